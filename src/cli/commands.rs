@@ -1,0 +1,191 @@
+//! The subcommands.
+
+use super::{bad, ClassifierKind, Command, Failure, RuleArgs};
+use anyhow::anyhow;
+use bargein::classify::{Classifier, RulesClassifier};
+use bargein::data::read_cases;
+use bargein::detect::DetectConfig;
+use bargein::eval::evaluate;
+use bargein::pipeline::{Decider, Query};
+use bargein::policy::PolicyConfig;
+use bargein::session::{simulate, Script, TimelineEntry};
+use serde_json::json;
+
+pub fn dispatch(cmd: Command) -> Result<(), Failure> {
+    match cmd {
+        Command::Classify {
+            robot_text,
+            elapsed,
+            user_text,
+            said_words,
+            remaining,
+            context,
+            classifier,
+            rules,
+            json,
+        } => {
+            let decider = decider(classifier, &rules)?;
+            if !elapsed.is_finite() || elapsed < 0.0 {
+                return Err(bad(anyhow!(
+                    "--elapsed must be a finite number >= 0, got {elapsed}"
+                )));
+            }
+            if let Some(r) = remaining {
+                if !r.is_finite() || r < 0.0 {
+                    return Err(bad(anyhow!(
+                        "--remaining must be a finite number >= 0, got {r}"
+                    )));
+                }
+            }
+            let total = bargein::features::text::robot_words(&robot_text).len();
+            if total == 0 {
+                return Err(bad(anyhow!("--robot-text has no words")));
+            }
+            if let Some(n) = said_words {
+                if n > total {
+                    return Err(bad(anyhow!(
+                        "--said-words {n} is more than the {total} words of --robot-text"
+                    )));
+                }
+            }
+            let q = Query {
+                context,
+                said_words,
+                remaining_s: remaining,
+                ..Query::new(robot_text, elapsed, user_text)
+            };
+            let d = decider.decide_with_intent(&q).map_err(super::internal)?;
+            let probs = d.probs.expect("decide_with_intent gives probabilities");
+            let (intent, confidence) = probs.top();
+            if json {
+                let out = json!({
+                    "intent": intent.as_str(),
+                    "confidence": confidence,
+                    "probs": probs.to_map(),
+                    "strategy": d.strategy.as_str(),
+                    "decided_by": String::from(d.decided_by.clone()),
+                    "detection": d.detection,
+                    "said_words": d.said_words,
+                    "remaining_s": d.remaining_s,
+                    "user_words": d.user_words,
+                });
+                println!("{out}");
+            } else {
+                println!("intent:     {intent} ({confidence:.2})");
+                println!("strategy:   {}", d.strategy);
+                println!("decided by: {}", String::from(d.decided_by));
+                println!(
+                    "timing:     {} words said, {:.2} s left",
+                    d.said_words, d.remaining_s
+                );
+            }
+            Ok(())
+        }
+        Command::Eval {
+            data,
+            classifier,
+            rules,
+            json,
+        } => {
+            let decider = decider(classifier, &rules)?;
+            let cases = read_cases(&data).map_err(bad)?;
+            let report =
+                evaluate(&decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", data.display())))?;
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string(&report).map_err(super::internal)?
+                );
+            } else {
+                println!(
+                    "{}: {} cases, classifier {}",
+                    data.display(),
+                    report.n,
+                    report.classifier
+                );
+                println!(
+                    "accuracy {:.4}  macro-F1 {:.4}",
+                    report.accuracy, report.macro_f1
+                );
+                for (label, c) in &report.per_class {
+                    println!(
+                        "  {label:<27} P {:.3}  R {:.3}  F1 {:.3}  n {}",
+                        c.precision, c.recall, c.f1, c.support
+                    );
+                }
+                let ps = &report.policy_success;
+                println!(
+                    "successful handling: model {:.4}, ignore {:.4}, always yield {:.4}",
+                    ps["model"], ps["ignore"], ps["always_yield"]
+                );
+                println!(
+                    "stop detection: precision {:.4}, recall {:.4}",
+                    report.stop_detection.precision, report.stop_detection.recall
+                );
+                println!(
+                    "latency per case: p50 {:.4} ms, p99 {:.4} ms",
+                    report.latency_ms.p50, report.latency_ms.p99
+                );
+                for (s, sc) in &report.per_setting {
+                    println!(
+                        "  setting {s:<26} n {:<5} acc {:.3}  macro-F1 {:.3}",
+                        sc.n, sc.accuracy, sc.macro_f1
+                    );
+                }
+            }
+            Ok(())
+        }
+        Command::Simulate { file, json, events } => {
+            let script = Script::load(&file).map_err(bad)?;
+            let classifier: Box<dyn Classifier> = Box::new(RulesClassifier);
+            let timeline = simulate(&script, classifier).map_err(bad)?;
+            if !script.title.is_empty() && !json {
+                println!("# {}", script.title);
+            }
+            for entry in &timeline {
+                let is_event = matches!(entry, TimelineEntry::Event { .. });
+                if is_event && !events {
+                    continue;
+                }
+                if json {
+                    println!("{}", serde_json::to_string(entry).map_err(super::internal)?);
+                } else {
+                    println!("{entry}");
+                }
+            }
+            Ok(())
+        }
+    }
+}
+
+fn decider(kind: ClassifierKind, rules: &RuleArgs) -> Result<Decider, Failure> {
+    for (name, v) in [
+        ("--finish-up", rules.finish_up),
+        ("--min-elapsed", rules.min_elapsed),
+    ] {
+        if !v.is_finite() || v < 0.0 {
+            return Err(bad(anyhow!("{name} must be a finite number >= 0, got {v}")));
+        }
+    }
+    if !rules.words_per_s.is_finite() || rules.words_per_s <= 0.0 {
+        return Err(bad(anyhow!(
+            "--words-per-s must be a positive number, got {}",
+            rules.words_per_s
+        )));
+    }
+    let classifier: Box<dyn Classifier> = match kind {
+        ClassifierKind::Rules => Box::new(RulesClassifier),
+    };
+    let mut detect = DetectConfig {
+        finish_up_s: rules.finish_up,
+        min_elapsed_s: rules.min_elapsed,
+        ..DetectConfig::default()
+    };
+    if !rules.robot_names.is_empty() {
+        detect.robot_names = rules.robot_names.clone();
+        detect.asr_spellings.clear();
+    }
+    let mut d = Decider::with_config(classifier, detect, PolicyConfig::default());
+    d.words_per_s = rules.words_per_s;
+    Ok(d)
+}

@@ -1,0 +1,136 @@
+//! Command-line front end: argument parsing (clap), output formatting and exit codes
+//! (0 success, 2 bad input or usage, 1 internal failure). The library never sees clap.
+
+mod commands;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "bargein",
+    version,
+    about = "Interruption handling for conversational robots: detect, classify, decide."
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+pub enum ClassifierKind {
+    /// The transparent rule-based classifier.
+    Rules,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct RuleArgs {
+    /// The robot's name, a wakeword (repeat for several; default Luna).
+    #[arg(long = "robot-name")]
+    pub robot_names: Vec<String>,
+    /// Less planned speech left than this (seconds) and the robot just finishes.
+    #[arg(long, default_value_t = 2.0)]
+    pub finish_up: f64,
+    /// Ignore overlaps earlier than this in the robot's turn (seconds; 0 disables).
+    #[arg(long, default_value_t = 1.0)]
+    pub min_elapsed: f64,
+    /// Speaking rate for estimating said words and remaining time (words per second).
+    #[arg(long, default_value_t = 3.0)]
+    pub words_per_s: f64,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Decide one interruption.
+    Classify {
+        /// The robot's full planned utterance.
+        #[arg(long)]
+        robot_text: String,
+        /// Seconds into the robot's turn when the user started speaking.
+        #[arg(long)]
+        elapsed: f64,
+        /// What the user said (ASR transcript).
+        #[arg(long)]
+        user_text: String,
+        /// Words of the robot text already spoken (estimated from the rate when absent).
+        #[arg(long)]
+        said_words: Option<usize>,
+        /// Planned robot speech left in seconds (estimated when absent).
+        #[arg(long)]
+        remaining: Option<f64>,
+        /// Short description of the setting.
+        #[arg(long, default_value = "")]
+        context: String,
+        #[arg(long, value_enum, default_value_t = ClassifierKind::Rules)]
+        classifier: ClassifierKind,
+        #[command(flatten)]
+        rules: RuleArgs,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Score a classifier on a labelled case file.
+    Eval {
+        /// JSONL case file.
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, value_enum, default_value_t = ClassifierKind::Rules)]
+        classifier: ClassifierKind,
+        #[command(flatten)]
+        rules: RuleArgs,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Replay a scripted conversation and print the timeline.
+    Simulate {
+        /// Script file (JSON), e.g. data/sessions/desert-survival.json.
+        file: PathBuf,
+        /// One JSON object per line instead of the readable timeline.
+        #[arg(long)]
+        json: bool,
+        /// Print the robot's and user's events too, not only detections, decisions and actions.
+        #[arg(long)]
+        events: bool,
+    },
+}
+
+/// An error with its exit code.
+pub struct Failure {
+    pub code: i32,
+    pub error: anyhow::Error,
+}
+
+/// Bad input or usage: exit code 2.
+pub fn bad(error: impl Into<anyhow::Error>) -> Failure {
+    Failure {
+        code: 2,
+        error: error.into(),
+    }
+}
+
+/// Internal failure: exit code 1.
+pub fn internal(error: impl Into<anyhow::Error>) -> Failure {
+    Failure {
+        code: 1,
+        error: error.into(),
+    }
+}
+
+pub fn run() -> i32 {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            return code;
+        }
+    };
+    match commands::dispatch(cli.command) {
+        Ok(()) => 0,
+        Err(f) => {
+            eprintln!("bargein: error: {:#}", f.error);
+            f.code
+        }
+    }
+}

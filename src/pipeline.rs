@@ -1,0 +1,229 @@
+//! One decision through the stages, offline: detect → classify → policy. `session` makes the
+//! same decision in real time; `eval` and the CLI call this.
+
+use crate::classify::{Classifier, ClassifyError, Input, Intent, Probs, Turn};
+use crate::data::Case;
+use crate::detect::{DetectConfig, Detection, Detector};
+use crate::features::text::{counted_words, robot_words};
+use crate::features::timing::{SpeechClock, DEFAULT_WORDS_PER_S};
+use crate::policy::{Policy, PolicyConfig, Strategy};
+use serde::Serialize;
+
+/// One interruption to decide.
+#[derive(Debug, Clone)]
+pub struct Query {
+    pub context: String,
+    pub history: Vec<Turn>,
+    pub robot_text: String,
+    pub elapsed_s: f64,
+    /// Words already spoken; estimated from the speaking rate when `None`.
+    pub said_words: Option<usize>,
+    /// Planned speech left; estimated when `None`.
+    pub remaining_s: Option<f64>,
+    pub user_text: String,
+}
+
+impl Query {
+    pub fn new(
+        robot_text: impl Into<String>,
+        elapsed_s: f64,
+        user_text: impl Into<String>,
+    ) -> Query {
+        Query {
+            context: String::new(),
+            history: Vec::new(),
+            robot_text: robot_text.into(),
+            elapsed_s,
+            said_words: None,
+            remaining_s: None,
+            user_text: user_text.into(),
+        }
+    }
+
+    pub fn from_case(case: &Case) -> Query {
+        Query {
+            context: case.context.clone(),
+            history: case.history.clone(),
+            robot_text: case.robot_text.clone(),
+            elapsed_s: case.elapsed_s,
+            said_words: case.said_words,
+            remaining_s: case.remaining_s,
+            user_text: case.user_text.clone(),
+        }
+    }
+}
+
+/// Who made a decision: a detection rule, or the named classifier.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(into = "String")]
+pub enum DecidedBy {
+    Rule,
+    Classifier(String),
+}
+
+impl From<DecidedBy> for String {
+    fn from(d: DecidedBy) -> String {
+        match d {
+            DecidedBy::Rule => "rule".into(),
+            DecidedBy::Classifier(n) => n,
+        }
+    }
+}
+
+/// The outcome for one interruption.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub detection: Detection,
+    /// The classifier's (or the wakeword rule's) intent; `None` when a timing rule decided
+    /// without the classifier.
+    pub probs: Option<Probs>,
+    pub strategy: Strategy,
+    pub decided_by: DecidedBy,
+    pub said_words: usize,
+    pub remaining_s: f64,
+    /// Words of the user's speech that count for the backchannel rule.
+    pub user_words: usize,
+}
+
+impl Decision {
+    pub fn intent(&self) -> Option<Intent> {
+        self.probs.map(|p| p.top().0)
+    }
+
+    /// The intent, or agreement when a timing rule decided without the classifier (the robot
+    /// keeps talking, as after agreement): for display.
+    pub fn intent_or_default(&self) -> Intent {
+        self.intent().unwrap_or(Intent::Agreement)
+    }
+}
+
+/// Makes decisions: detector, classifier and policy with their configuration.
+pub struct Decider {
+    pub detector: Detector,
+    pub policy: Policy,
+    pub classifier: Box<dyn Classifier>,
+    /// Speaking rate used when a query has no `said_words` / `remaining_s`.
+    pub words_per_s: f64,
+}
+
+impl Decider {
+    pub fn new(classifier: Box<dyn Classifier>) -> Decider {
+        Decider::with_config(classifier, DetectConfig::default(), PolicyConfig::default())
+    }
+
+    pub fn with_config(
+        classifier: Box<dyn Classifier>,
+        detect: DetectConfig,
+        policy: PolicyConfig,
+    ) -> Decider {
+        Decider {
+            detector: Detector::new(detect),
+            policy: Policy::new(policy),
+            classifier,
+            words_per_s: DEFAULT_WORDS_PER_S,
+        }
+    }
+
+    /// The decision for `q`. Timing rules skip the classifier; see [`Decider::classify`] to get
+    /// an intent regardless.
+    pub fn decide(&self, q: &Query) -> Result<Decision, ClassifyError> {
+        self.decide_inner(q, false)
+    }
+
+    /// Like [`Decider::decide`], but runs the classifier also where a timing rule decided, so
+    /// that every decision carries an intent (for `classify --json` and `eval`).
+    pub fn decide_with_intent(&self, q: &Query) -> Result<Decision, ClassifyError> {
+        self.decide_inner(q, true)
+    }
+
+    fn decide_inner(&self, q: &Query, always_classify: bool) -> Result<Decision, ClassifyError> {
+        let words = robot_words(&q.robot_text);
+        let clock = SpeechClock::Rate(self.words_per_s);
+        let said = q
+            .said_words
+            .unwrap_or_else(|| clock.said_words(q.elapsed_s, words.len()))
+            .min(words.len());
+        let remaining = q
+            .remaining_s
+            .unwrap_or_else(|| clock.remaining_s(q.elapsed_s, said, words.len()));
+        let user_words = counted_words(&q.user_text);
+        let detection = self.detector.detect(&q.user_text, q.elapsed_s, remaining);
+        let classify = || {
+            let input = Input {
+                context: &q.context,
+                history: &q.history,
+                said: &words[..said],
+                unsaid: &words[said..],
+                user_text: &q.user_text,
+                elapsed_s: q.elapsed_s,
+                remaining_s: remaining,
+            };
+            self.classifier.classify(&input)
+        };
+        let (probs, strategy, decided_by) = match Policy::for_detection(&detection) {
+            Some(strategy) => {
+                let probs = match detection {
+                    Detection::Wakeword { .. } => Some(Probs::certain(Intent::Disruptive)),
+                    _ if always_classify => Some(classify()?),
+                    _ => None,
+                };
+                (probs, strategy, DecidedBy::Rule)
+            }
+            None => {
+                let probs = classify()?;
+                let strategy = self.policy.choose(probs.top().0, user_words, q.elapsed_s);
+                (
+                    Some(probs),
+                    strategy,
+                    DecidedBy::Classifier(self.classifier.name().to_string()),
+                )
+            }
+        };
+        Ok(Decision {
+            detection,
+            probs,
+            strategy,
+            decided_by,
+            said_words: said,
+            remaining_s: remaining,
+            user_words,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::classify::RulesClassifier;
+
+    #[test]
+    fn rules_then_policy() {
+        let d = Decider::new(Box::new(RulesClassifier));
+        let text = "Next, I suggest the parachute. It can serve as a shelter and a signal, and it is light to carry around.";
+        let dec = d
+            .decide(&Query {
+                said_words: Some(5),
+                remaining_s: Some(5.0),
+                ..Query::new(text, 1.7, "yeah")
+            })
+            .unwrap();
+        assert_eq!(dec.strategy, Strategy::Continue);
+        assert_eq!(dec.decided_by, DecidedBy::Classifier("rules".into()));
+        let dec = d.decide(&Query::new(text, 1.7, "Luna stop")).unwrap();
+        assert_eq!(dec.strategy, Strategy::YieldImmediately);
+        assert_eq!(dec.decided_by, DecidedBy::Rule);
+        assert_eq!(dec.intent(), Some(Intent::Disruptive));
+        let dec = d.decide(&Query::new(text, 6.5, "no")).unwrap();
+        assert_eq!(
+            dec.strategy,
+            Strategy::FinishUp,
+            "21 words at 3/s: 0.5 s left"
+        );
+        assert_eq!(dec.intent(), None);
+        assert!(d
+            .decide_with_intent(&Query::new(text, 6.5, "no"))
+            .unwrap()
+            .intent()
+            .is_some());
+    }
+}

@@ -1,0 +1,771 @@
+//! The real-time session: an event-driven state machine for one robot turn after another.
+//!
+//! Events come in ([`Event`]: robot turn started, TTS progress, user speech started/ended, ASR
+//! partial and final transcripts, robot turn finished, clock ticks); steps come out ([`Step`]:
+//! detections, decisions, and [`Action`]s for the host — pause speech, speak text, resume from
+//! word N, yield, nod). Time comes only from the events, never from the wall clock, so every run
+//! is replayable.
+//!
+//! How decisions are timed:
+//! - A wakeword in an ASR partial pauses speech and yields at once; the final transcript then
+//!   only produces the new response.
+//! - When the user keeps talking over the robot for `hold_s` (default 0.6 s, longer than a
+//!   backchannel) outside the finish-up window and after `min_elapsed_s`, the robot pauses to
+//!   listen, as people do; the decision still waits for the final transcript.
+//! - The policy decides on the final transcript. If no final comes within `asr_timeout_s` of the
+//!   end of the user's speech, the overlap is treated as one without words.
+
+mod script;
+
+pub use script::{simulate, Script, ScriptError, ScriptTurn, ScriptUser, TimelineEntry};
+
+use crate::classify::{Classifier, Intent, Turn};
+use crate::detect::{DetectConfig, Detection};
+use crate::features::text::robot_words;
+use crate::features::timing::{SpeechClock, DEFAULT_WORDS_PER_S};
+use crate::pipeline::{DecidedBy, Decider, Query};
+use crate::policy::{PolicyConfig, Strategy};
+use crate::respond::{Interrupted, LlmRequest, Responder};
+use serde::{Deserialize, Serialize};
+
+/// Settings of a session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SessionConfig {
+    pub detect: DetectConfig,
+    pub policy: PolicyConfig,
+    /// Speaking rate of the robot's voice, words per second, when no word timings are given.
+    pub words_per_s: f64,
+    /// User speech over the robot for this long makes the robot pause and listen (seconds).
+    pub hold_s: f64,
+    /// No final transcript this long after the user stopped: treat as an overlap without words.
+    pub asr_timeout_s: f64,
+    /// Seed of the acknowledgement choices.
+    pub seed: u64,
+    /// Context line passed to LLM requests.
+    pub context: String,
+}
+
+impl Default for SessionConfig {
+    fn default() -> Self {
+        SessionConfig {
+            detect: DetectConfig::default(),
+            policy: PolicyConfig::default(),
+            words_per_s: DEFAULT_WORDS_PER_S,
+            hold_s: 0.6,
+            asr_timeout_s: 2.0,
+            seed: 0,
+            context: String::new(),
+        }
+    }
+}
+
+/// What the host tells the session. `t` is the host's clock in seconds; it must not go back.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Event {
+    /// The robot starts speaking `text`; `word_times` are the start times of its words in
+    /// seconds from now (optional), `end_s` the end of the last word.
+    RobotTurnStarted {
+        t: f64,
+        text: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        word_times: Option<Vec<f64>>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        end_s: Option<f64>,
+    },
+    /// The robot's voice is now at word `word` (0-based) of the current turn.
+    TtsProgress {
+        t: f64,
+        word: usize,
+    },
+    UserSpeechStarted {
+        t: f64,
+    },
+    UserSpeechEnded {
+        t: f64,
+    },
+    AsrPartial {
+        t: f64,
+        text: String,
+    },
+    AsrFinal {
+        t: f64,
+        text: String,
+    },
+    /// The robot's voice played the end of the turn.
+    RobotTurnFinished {
+        t: f64,
+    },
+    /// Time passes; lets the session act on timeouts between other events.
+    Tick {
+        t: f64,
+    },
+}
+
+impl Event {
+    pub fn t(&self) -> f64 {
+        match self {
+            Event::RobotTurnStarted { t, .. }
+            | Event::TtsProgress { t, .. }
+            | Event::UserSpeechStarted { t }
+            | Event::UserSpeechEnded { t }
+            | Event::AsrPartial { t, .. }
+            | Event::AsrFinal { t, .. }
+            | Event::RobotTurnFinished { t }
+            | Event::Tick { t } => *t,
+        }
+    }
+}
+
+/// Why speech is said.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Purpose {
+    Acknowledgement,
+    Clarification,
+    WrapUp,
+    NewResponse,
+}
+
+/// What the host must do.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "action", rename_all = "snake_case")]
+pub enum Action {
+    /// Stop the voice now (the turn may go on later).
+    PauseSpeech,
+    /// Nod (non-verbal acknowledgement).
+    Nod,
+    /// Say this text now.
+    Speak {
+        text: String,
+        purpose: Purpose,
+        words: usize,
+        est_s: f64,
+        /// The request an LLM would get for a better text, where one helps.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        llm_request: Option<LlmRequest>,
+    },
+    /// Go on with the planned utterance from word `word` (0-based) once anything said has
+    /// ended; `text` is what follows from there.
+    ResumeFrom { word: usize, text: String },
+    /// Give up the rest of the planned turn; the floor is the user's.
+    Yield,
+}
+
+impl Action {
+    /// Short name, as in the JSON tag.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Action::PauseSpeech => "pause_speech",
+            Action::Nod => "nod",
+            Action::Speak { .. } => "speak",
+            Action::ResumeFrom { .. } => "resume_from",
+            Action::Yield => "yield",
+        }
+    }
+}
+
+/// A decision the session made.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DecisionRecord {
+    pub intent: Option<Intent>,
+    pub confidence: Option<f32>,
+    pub strategy: Strategy,
+    pub decided_by: DecidedBy,
+    pub user_text: String,
+    pub elapsed_s: f64,
+    pub said_words: usize,
+    pub remaining_s: f64,
+    /// True when the decision came from an ASR partial (wakeword).
+    pub on_partial: bool,
+}
+
+/// What the session noticed.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "detected", rename_all = "kebab-case")]
+pub enum Detected {
+    /// User speech started while the robot was speaking.
+    Overlap {
+        elapsed_s: f64,
+        said_words: usize,
+        remaining_s: f64,
+    },
+    /// User speech started while the robot was silent: an ordinary user turn.
+    UserTurn,
+    /// A wakeword in a partial transcript.
+    Wakeword { word: String },
+    /// The user kept talking over the robot for `hold_s`: pause and listen.
+    Hold,
+    /// No final transcript arrived in time.
+    AsrTimeout,
+}
+
+/// One entry of the session's output.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum Step {
+    Detected {
+        t: f64,
+        #[serde(flatten)]
+        what: Detected,
+    },
+    Decided {
+        t: f64,
+        #[serde(flatten)]
+        decision: DecisionRecord,
+    },
+    Action {
+        t: f64,
+        #[serde(flatten)]
+        action: Action,
+    },
+}
+
+/// Events the session refuses; the state is left as it was.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SessionError {
+    #[error("event time {t} is not a finite number")]
+    BadTime { t: f64 },
+    #[error("event time {t} is before the previous event's time {last}")]
+    TimeWentBack { t: f64, last: f64 },
+    #[error("robot_turn_started: {0}")]
+    BadTurn(String),
+    #[error("tts_progress: word {word} is past the end of the turn ({words} words)")]
+    BadProgress { word: usize, words: usize },
+}
+
+#[derive(Debug, Clone)]
+struct RobotTurn {
+    text: String,
+    words: usize,
+    clock: SpeechClock,
+    start_t: f64,
+    /// Where the voice is anchored: word `anchor_word` started at `anchor_t`.
+    anchor_word: usize,
+    anchor_t: f64,
+    /// Word at which the voice was paused; `None` while speaking.
+    paused_at: Option<usize>,
+    /// The turn has ended (finished or yielded).
+    over: bool,
+}
+
+impl RobotTurn {
+    /// Words spoken at time `t`.
+    fn said_at(&self, t: f64) -> usize {
+        if let Some(w) = self.paused_at {
+            return w;
+        }
+        let offset = self.clock.word_start(self.anchor_word);
+        let local = offset + (t - self.anchor_t).max(0.0);
+        self.clock
+            .said_words(local, self.words)
+            .max(self.anchor_word.min(self.words))
+    }
+
+    fn remaining_at(&self, t: f64, said: usize) -> f64 {
+        match &self.clock {
+            SpeechClock::Rate(_) => self.clock.remaining_s(0.0, said, self.words),
+            SpeechClock::WordTimes { .. } => {
+                let offset = self.clock.word_start(self.anchor_word);
+                let local = if self.paused_at.is_some() {
+                    self.clock.word_start(said)
+                } else {
+                    offset + (t - self.anchor_t).max(0.0)
+                };
+                self.clock.remaining_s(local, said, self.words)
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Overlap {
+    onset_t: f64,
+    elapsed_s: f64,
+    said_words: usize,
+    remaining_s: f64,
+    speech_ended_t: Option<f64>,
+    decided: bool,
+    /// A rule (finish-up, too early) means the robot keeps talking through this overlap.
+    keep_talking: bool,
+}
+
+/// The session for one robot-user conversation.
+pub struct Session {
+    config: SessionConfig,
+    decider: Decider,
+    responder: Responder,
+    last_t: f64,
+    turn: Option<RobotTurn>,
+    overlap: Option<Overlap>,
+    history: Vec<Turn>,
+}
+
+impl Session {
+    pub fn new(config: SessionConfig, classifier: Box<dyn Classifier>) -> Session {
+        let mut decider =
+            Decider::with_config(classifier, config.detect.clone(), config.policy.clone());
+        decider.words_per_s = config.words_per_s;
+        let mut responder = Responder::new(config.seed);
+        responder.words_per_s = config.words_per_s;
+        if let Some(name) = config.detect.robot_names.first() {
+            responder.robot_name = name.clone();
+        }
+        Session {
+            config,
+            decider,
+            responder,
+            last_t: f64::NEG_INFINITY,
+            turn: None,
+            overlap: None,
+            history: Vec::new(),
+        }
+    }
+
+    pub fn config(&self) -> &SessionConfig {
+        &self.config
+    }
+
+    /// The conversation so far as it was really spoken.
+    pub fn history(&self) -> &[Turn] {
+        &self.history
+    }
+
+    /// True while the robot's voice is playing its planned turn.
+    pub fn robot_speaking(&self) -> bool {
+        self.turn
+            .as_ref()
+            .is_some_and(|t| !t.over && t.paused_at.is_none())
+    }
+
+    /// Feeds one event; returns what the session noticed, decided and wants done.
+    pub fn handle(&mut self, event: Event) -> Result<Vec<Step>, SessionError> {
+        let t = event.t();
+        if !t.is_finite() {
+            return Err(SessionError::BadTime { t });
+        }
+        if t < self.last_t {
+            return Err(SessionError::TimeWentBack {
+                t,
+                last: self.last_t,
+            });
+        }
+        let mut out = Vec::new();
+        match event {
+            Event::RobotTurnStarted {
+                text,
+                word_times,
+                end_s,
+                ..
+            } => {
+                let words = robot_words(&text).len();
+                let clock = match word_times {
+                    None => SpeechClock::Rate(self.config.words_per_s),
+                    Some(starts) => {
+                        if starts.len() != words {
+                            return Err(SessionError::BadTurn(format!(
+                                "{} word_times for {words} words",
+                                starts.len()
+                            )));
+                        }
+                        if starts.iter().any(|s| !s.is_finite() || *s < 0.0)
+                            || starts.windows(2).any(|p| p[1] < p[0])
+                        {
+                            return Err(SessionError::BadTurn(
+                                "word_times must be finite, >= 0 and non-decreasing".into(),
+                            ));
+                        }
+                        let last = starts.last().copied().unwrap_or(0.0);
+                        let end = end_s.unwrap_or(last + 1.0 / self.config.words_per_s);
+                        if !end.is_finite() || end < last {
+                            return Err(SessionError::BadTurn(
+                                "end_s must be finite and after the last word".into(),
+                            ));
+                        }
+                        SpeechClock::WordTimes { starts, end }
+                    }
+                };
+                self.close_turn(t);
+                self.turn = Some(RobotTurn {
+                    text,
+                    words,
+                    clock,
+                    start_t: t,
+                    anchor_word: 0,
+                    anchor_t: t,
+                    paused_at: None,
+                    over: false,
+                });
+                self.overlap = None;
+            }
+            Event::TtsProgress { word, .. } => {
+                if let Some(turn) = self.turn.as_mut().filter(|tr| !tr.over) {
+                    if word > turn.words {
+                        return Err(SessionError::BadProgress {
+                            word,
+                            words: turn.words,
+                        });
+                    }
+                    turn.anchor_word = word;
+                    turn.anchor_t = t;
+                }
+            }
+            Event::UserSpeechStarted { .. } => {
+                match (&self.overlap, self.robot_speaking()) {
+                    (Some(o), _) if !o.decided => {} // the same overlap goes on (the user paused briefly)
+                    (_, true) => {
+                        let turn = self.turn.as_ref().expect("speaking implies a turn");
+                        let said = turn.said_at(t);
+                        let remaining = turn.remaining_at(t, said);
+                        let elapsed = t - turn.start_t;
+                        let detector = &self.decider.detector;
+                        let keep_talking =
+                            detector.in_finish_up(remaining) || detector.too_early(elapsed);
+                        self.overlap = Some(Overlap {
+                            onset_t: t,
+                            elapsed_s: elapsed,
+                            said_words: said,
+                            remaining_s: remaining,
+                            speech_ended_t: None,
+                            decided: false,
+                            keep_talking,
+                        });
+                        out.push(Step::Detected {
+                            t,
+                            what: Detected::Overlap {
+                                elapsed_s: elapsed,
+                                said_words: said,
+                                remaining_s: remaining,
+                            },
+                        });
+                    }
+                    _ => out.push(Step::Detected {
+                        t,
+                        what: Detected::UserTurn,
+                    }),
+                }
+            }
+            Event::UserSpeechEnded { .. } => {
+                self.check_hold(t, &mut out);
+                if let Some(o) = self.overlap.as_mut() {
+                    o.speech_ended_t = Some(t);
+                }
+            }
+            Event::AsrPartial { text, .. } => {
+                if let Some(o) = self.overlap.as_ref().filter(|o| !o.decided) {
+                    if let Some(word) = self.decider.detector.wakeword(&text) {
+                        let o = o.clone();
+                        out.push(Step::Detected {
+                            t,
+                            what: Detected::Wakeword { word: word.clone() },
+                        });
+                        self.decide_wakeword(t, &o, &text, &mut out);
+                        return self.finish(t, out);
+                    }
+                }
+                self.check_hold(t, &mut out);
+            }
+            Event::AsrFinal { text, .. } => self.on_final(t, &text, &mut out),
+            Event::RobotTurnFinished { .. } => {
+                if let Some(turn) = self.turn.as_mut().filter(|tr| !tr.over) {
+                    turn.over = true;
+                    let text = turn.text.clone();
+                    if self.overlap.is_none() {
+                        self.history.push(Turn {
+                            role: crate::classify::Role::Robot,
+                            text,
+                        });
+                    }
+                }
+            }
+            Event::Tick { .. } => {
+                self.check_hold(t, &mut out);
+                let timed_out = self.overlap.as_ref().is_some_and(|o| {
+                    !o.decided
+                        && o.speech_ended_t
+                            .is_some_and(|e| t - e >= self.config.asr_timeout_s)
+                });
+                if timed_out {
+                    out.push(Step::Detected {
+                        t,
+                        what: Detected::AsrTimeout,
+                    });
+                    self.on_final(t, "", &mut out);
+                }
+            }
+        }
+        self.finish(t, out)
+    }
+
+    fn finish(&mut self, t: f64, out: Vec<Step>) -> Result<Vec<Step>, SessionError> {
+        self.last_t = t;
+        Ok(out)
+    }
+
+    fn close_turn(&mut self, _t: f64) {
+        if let Some(turn) = self.turn.take() {
+            if !turn.over && self.overlap.is_none() {
+                self.history.push(Turn {
+                    role: crate::classify::Role::Robot,
+                    text: turn.text,
+                });
+            }
+        }
+    }
+
+    /// Pause to listen when the user has talked over the robot for `hold_s`.
+    fn check_hold(&mut self, t: f64, out: &mut Vec<Step>) {
+        let Some(o) = self.overlap.as_ref() else {
+            return;
+        };
+        if o.decided
+            || o.keep_talking
+            || t - o.onset_t < self.config.hold_s
+            || !self.robot_speaking()
+        {
+            return;
+        }
+        out.push(Step::Detected {
+            t,
+            what: Detected::Hold,
+        });
+        self.pause(t, out);
+    }
+
+    fn pause(&mut self, t: f64, out: &mut Vec<Step>) {
+        if let Some(turn) = self
+            .turn
+            .as_mut()
+            .filter(|tr| !tr.over && tr.paused_at.is_none())
+        {
+            turn.paused_at = Some(turn.said_at(t));
+            out.push(Step::Action {
+                t,
+                action: Action::PauseSpeech,
+            });
+        }
+    }
+
+    fn decide_wakeword(&mut self, t: f64, o: &Overlap, text: &str, out: &mut Vec<Step>) {
+        self.pause(t, out);
+        out.push(Step::Decided {
+            t,
+            decision: DecisionRecord {
+                intent: Some(Intent::Disruptive),
+                confidence: Some(1.0),
+                strategy: Strategy::YieldImmediately,
+                decided_by: DecidedBy::Rule,
+                user_text: text.to_string(),
+                elapsed_s: o.elapsed_s,
+                said_words: o.said_words,
+                remaining_s: o.remaining_s,
+                on_partial: true,
+            },
+        });
+        self.end_turn_spoken(o.said_words);
+        out.push(Step::Action {
+            t,
+            action: Action::Yield,
+        });
+        if let Some(ov) = self.overlap.as_mut() {
+            ov.decided = true;
+        }
+    }
+
+    /// Puts the spoken part of the current turn into the history and ends the turn.
+    fn end_turn_spoken(&mut self, said: usize) {
+        if let Some(turn) = self.turn.as_mut() {
+            let words = robot_words(&turn.text);
+            let spoken = words[..said.min(words.len())].join(" ");
+            let text = if said < words.len() {
+                format!("{spoken} {}", crate::respond::INTERRUPTED)
+                    .trim()
+                    .to_string()
+            } else {
+                spoken
+            };
+            self.history.push(Turn {
+                role: crate::classify::Role::Robot,
+                text,
+            });
+            turn.over = true;
+        }
+    }
+
+    fn on_final(&mut self, t: f64, text: &str, out: &mut Vec<Step>) {
+        let Some(o) = self.overlap.clone() else {
+            // the user spoke while the robot was silent: an ordinary turn for the host
+            if !text.trim().is_empty() {
+                self.history.push(Turn {
+                    role: crate::classify::Role::User,
+                    text: text.to_string(),
+                });
+            }
+            return;
+        };
+        self.overlap = None;
+        let Some(turn) = self.turn.clone() else {
+            return;
+        };
+        let history_before: Vec<Turn> = self.history.clone();
+        let interrupted = Interrupted {
+            context: &self.config.context,
+            history: &history_before,
+            robot_text: &turn.text,
+            said_words: o.said_words,
+            user_text: text,
+        };
+        if o.decided {
+            // a wakeword already made the robot yield: now answer what was said
+            let plan = self.responder.plan(
+                Strategy::YieldImmediately,
+                Some(Intent::Disruptive),
+                &interrupted,
+            );
+            if let Some(say) = plan.say {
+                out.push(Step::Action {
+                    t,
+                    action: Action::Speak {
+                        text: say.text,
+                        purpose: Purpose::NewResponse,
+                        words: say.words,
+                        est_s: say.est_s,
+                        llm_request: plan.llm_request,
+                    },
+                });
+            }
+            self.history.push(Turn {
+                role: crate::classify::Role::User,
+                text: text.to_string(),
+            });
+            return;
+        }
+        let q = Query {
+            context: self.config.context.clone(),
+            history: history_before.clone(),
+            robot_text: turn.text.clone(),
+            elapsed_s: o.elapsed_s,
+            said_words: Some(o.said_words),
+            remaining_s: Some(o.remaining_s),
+            user_text: text.to_string(),
+        };
+        let decision = match self.decider.decide(&q) {
+            Ok(d) => d,
+            Err(_) => {
+                // no intent: treat as a backchannel-free overlap, the robot goes on
+                crate::pipeline::Decision {
+                    detection: Detection::NoWords,
+                    probs: None,
+                    strategy: Strategy::Ignore,
+                    decided_by: DecidedBy::Rule,
+                    said_words: o.said_words,
+                    remaining_s: o.remaining_s,
+                    user_words: 0,
+                }
+            }
+        };
+        let intent = decision.intent();
+        out.push(Step::Decided {
+            t,
+            decision: DecisionRecord {
+                intent,
+                confidence: decision.probs.map(|p| p.top().1),
+                strategy: decision.strategy,
+                decided_by: decision.decided_by.clone(),
+                user_text: text.to_string(),
+                elapsed_s: o.elapsed_s,
+                said_words: o.said_words,
+                remaining_s: o.remaining_s,
+                on_partial: false,
+            },
+        });
+        let plan = self.responder.plan(decision.strategy, intent, &interrupted);
+        let paused = turn.paused_at.is_some() && !turn.over;
+        let mut speak_s = 0.0;
+        let speak = |purpose: Purpose, out: &mut Vec<Step>, plan: &crate::respond::Plan| {
+            if let Some(say) = &plan.say {
+                out.push(Step::Action {
+                    t,
+                    action: Action::Speak {
+                        text: say.text.clone(),
+                        purpose,
+                        words: say.words,
+                        est_s: say.est_s,
+                        llm_request: plan.llm_request.clone(),
+                    },
+                });
+            }
+        };
+        match decision.strategy {
+            Strategy::FinishUp | Strategy::Ignore | Strategy::Continue => {
+                if paused {
+                    let word = if decision.strategy == Strategy::Continue {
+                        plan.resume_from.unwrap_or(o.said_words)
+                    } else {
+                        crate::respond::resume_point(&robot_words(&turn.text), o.said_words)
+                    };
+                    self.resume(t, word, 0.0, out);
+                }
+            }
+            Strategy::AckAndContinue | Strategy::ClarifyAndContinue => {
+                self.pause(t, out);
+                if decision.strategy == Strategy::AckAndContinue {
+                    out.push(Step::Action {
+                        t,
+                        action: Action::Nod,
+                    });
+                    speak(Purpose::Acknowledgement, out, &plan);
+                } else {
+                    speak(Purpose::Clarification, out, &plan);
+                }
+                if let Some(say) = &plan.say {
+                    speak_s = say.est_s;
+                }
+                let word = plan.resume_from.unwrap_or(o.said_words);
+                self.resume(t, word, speak_s, out);
+            }
+            Strategy::AckAndWrapUp => {
+                self.pause(t, out);
+                speak(Purpose::WrapUp, out, &plan);
+                self.end_turn_spoken(o.said_words);
+                out.push(Step::Action {
+                    t,
+                    action: Action::Yield,
+                });
+            }
+            Strategy::YieldImmediately => {
+                self.pause(t, out);
+                self.end_turn_spoken(o.said_words);
+                out.push(Step::Action {
+                    t,
+                    action: Action::Yield,
+                });
+                speak(Purpose::NewResponse, out, &plan);
+            }
+        }
+        if !text.trim().is_empty() && decision.strategy.ends_turn() {
+            self.history.push(Turn {
+                role: crate::classify::Role::User,
+                text: text.to_string(),
+            });
+        }
+    }
+
+    fn resume(&mut self, t: f64, word: usize, after_s: f64, out: &mut Vec<Step>) {
+        if let Some(turn) = self.turn.as_mut() {
+            if turn.over {
+                return;
+            }
+            let word = word.min(turn.words);
+            let text = robot_words(&turn.text)[word..].join(" ");
+            turn.paused_at = None;
+            turn.anchor_word = word;
+            turn.anchor_t = t + after_s;
+            out.push(Step::Action {
+                t,
+                action: Action::ResumeFrom { word, text },
+            });
+        }
+    }
+}
