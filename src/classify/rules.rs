@@ -237,7 +237,18 @@ impl RulesClassifier {
         // disruptive is the most common intent in the paper's study
         let mut s = [0.0f32, -0.5, 0.0, 0.5];
 
-        let words = normalize_words(input.user_text);
+        // two-token spellings of one-word backchannels ("uh huh", "mm hm")
+        let mut words = normalize_words(input.user_text);
+        for i in (1..words.len()).rev() {
+            let pair = format!("{} {}", words[i - 1], words[i]);
+            if matches!(
+                pair.as_str(),
+                "uh huh" | "mm hm" | "mm hmm" | "uh hum" | "m hm"
+            ) {
+                words[i - 1] = "uh-huh".into();
+                words.remove(i);
+            }
+        }
         let core: Vec<&str> = words
             .iter()
             .map(String::as_str)

@@ -46,6 +46,59 @@ pub fn sentence_end(words: &[&str], from: usize) -> usize {
         .map_or(words.len(), |i| i + 1)
 }
 
+/// The sentence a clarification most likely asks about, as a word range, when `said` words
+/// were spoken: the sentence in progress, or the one just finished when fewer than three words
+/// of the next had been said.
+pub fn asked_sentence(words: &[&str], said: usize) -> (usize, usize) {
+    let said = said.min(words.len());
+    let is_end = |w: &str| {
+        w.trim_end_matches(['"', '\'', ')', ']', '\u{201d}', '\u{2019}'])
+            .ends_with(['.', '!', '?'])
+    };
+    let start_of = |i: usize| {
+        words[..i]
+            .iter()
+            .rposition(|w| is_end(w))
+            .map_or(0, |j| j + 1)
+    };
+    let current = start_of(said);
+    if said - current < 3 && current > 0 {
+        (start_of(current - 1), current)
+    } else {
+        (current, sentence_end(words, current))
+    }
+}
+
+/// True when a transcript reads as a question (a question mark, or a question word first).
+pub fn is_question(text: &str) -> bool {
+    let first = crate::features::text::normalize_words(text)
+        .into_iter()
+        .find(|w| !crate::features::text::FILLERS.contains(&w.as_str()));
+    text.contains('?')
+        || first.is_some_and(|w| {
+            matches!(
+                w.as_str(),
+                "what"
+                    | "which"
+                    | "who"
+                    | "where"
+                    | "when"
+                    | "why"
+                    | "how"
+                    | "is"
+                    | "are"
+                    | "do"
+                    | "does"
+                    | "did"
+                    | "can"
+                    | "could"
+                    | "would"
+                    | "should"
+                    | "will"
+            )
+        })
+}
+
 /// Text the robot says, with its length for the next turn's timing.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Utterance {
@@ -118,10 +171,15 @@ const WRAP_UP_LEADS: &[&str] = &[
 ];
 const HAND_OVER: &[&str] = &["Go ahead.", "Over to you.", "Now, go ahead."];
 const NEW_RESPONSES: &[&str] = &[
-    "Okay, go ahead.",
-    "Sure, I'm listening.",
-    "Alright, tell me more.",
-    "Of course, what are you thinking?",
+    "Okay, understood.",
+    "Alright, let's go with that.",
+    "Sure, I hear you.",
+    "Okay, noted.",
+];
+const NEW_RESPONSES_TO_QUESTION: &[&str] = &[
+    "Good question, let me think about that.",
+    "Let me think about that for a second.",
+    "Good question.",
 ];
 
 impl Responder {
@@ -182,9 +240,9 @@ impl Responder {
                 plan.resume_from = Some(resume);
             }
             Strategy::ClarifyAndContinue => {
-                // template: repeat the sentence that was cut, then go on after it
-                let end = sentence_end(&words, resume);
-                let sentence = words[resume..end].join(" ");
+                // template: repeat the sentence asked about, then go on after it
+                let (from, to) = asked_sentence(&words, said);
+                let sentence = words[from..to].join(" ");
                 let lead = self.pick(CLARIFY_LEADS);
                 let text = if sentence.is_empty() {
                     lead.trim_end_matches(':').to_string() + "."
@@ -192,7 +250,7 @@ impl Responder {
                     format!("{lead} {sentence}")
                 };
                 plan.say = Some(Utterance::new(text, rate));
-                plan.resume_from = Some(end);
+                plan.resume_from = Some(to);
                 plan.llm_request = Some(self.request(PromptKind::Clarify, turn, &words, said));
             }
             Strategy::AckAndWrapUp => {
@@ -210,7 +268,12 @@ impl Responder {
                 plan.llm_request = Some(self.request(PromptKind::WrapUp, turn, &words, said));
             }
             Strategy::YieldImmediately => {
-                plan.say = Some(Utterance::new(self.pick(NEW_RESPONSES), rate));
+                let options = if is_question(turn.user_text) {
+                    NEW_RESPONSES_TO_QUESTION
+                } else {
+                    NEW_RESPONSES
+                };
+                plan.say = Some(Utterance::new(self.pick(options), rate));
                 plan.yields = true;
                 plan.llm_request = Some(self.request(PromptKind::NewResponse, turn, &words, said));
             }

@@ -757,7 +757,16 @@ impl Session {
             if turn.over {
                 return;
             }
-            let word = word.min(turn.words);
+            if word >= turn.words {
+                // nothing of the plan is left to say: the turn ends with what was just said
+                let text = turn.text.clone();
+                turn.over = true;
+                self.history.push(Turn {
+                    role: crate::classify::Role::Robot,
+                    text,
+                });
+                return;
+            }
             let text = robot_words(&turn.text)[word..].join(" ");
             turn.paused_at = None;
             turn.anchor_word = word;
