@@ -129,6 +129,56 @@ fn classify_rules_and_overrides() {
         "--json",
     ]));
     assert_eq!(wrap["strategy"], "ack-and-wrap-up");
+    let longer = stdout_json(&run(&[
+        "classify",
+        "--robot-text",
+        ROBOT,
+        "--elapsed",
+        "3.3",
+        "--user-text",
+        "yeah okay sure",
+        "--json",
+    ]));
+    assert_eq!(longer["strategy"], "ack-and-continue");
+    let three = stdout_json(&run(&[
+        "classify",
+        "--robot-text",
+        ROBOT,
+        "--elapsed",
+        "3.3",
+        "--user-text",
+        "yeah okay sure",
+        "--backchannel-max-words",
+        "3",
+        "--json",
+    ]));
+    assert_eq!(three["strategy"], "continue");
+    let alias = stdout_json(&run(&[
+        "classify",
+        "--robot-text",
+        ROBOT,
+        "--elapsed",
+        "3.3",
+        "--user-text",
+        "lunar hold on",
+        "--wakeword",
+        "lunar",
+        "--json",
+    ]));
+    assert_eq!(alias["decided_by"], "rule");
+    let wrap = stdout_json(&run(&[
+        "classify",
+        "--robot-text",
+        ROBOT,
+        "--elapsed",
+        "2.0",
+        "--user-text",
+        "no we need water first",
+        "--wrap-up-before",
+        "1.5",
+        "--json",
+    ]));
+    assert_eq!(wrap["strategy"], "yield-immediately");
     let empty = stdout_json(&run(&[
         "classify",
         "--robot-text",

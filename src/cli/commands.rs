@@ -185,7 +185,12 @@ fn decider(kind: ClassifierKind, rules: &RuleArgs) -> Result<Decider, Failure> {
         detect.robot_names = rules.robot_names.clone();
         detect.asr_spellings.clear();
     }
-    let mut d = Decider::with_config(classifier, detect, PolicyConfig::default());
+    detect.asr_spellings.extend(rules.wakewords.iter().cloned());
+    let policy = PolicyConfig {
+        backchannel_max_words: rules.backchannel_max_words,
+        wrap_up_before_s: rules.wrap_up_before,
+    };
+    let mut d = Decider::with_config(classifier, detect, policy);
     d.words_per_s = rules.words_per_s;
     Ok(d)
 }

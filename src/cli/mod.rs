@@ -37,6 +37,16 @@ pub struct RuleArgs {
     /// Speaking rate for estimating said words and remaining time (words per second).
     #[arg(long, default_value_t = 3.0)]
     pub words_per_s: f64,
+    /// Further wakewords besides the robot's name and "stop" (repeat for several), such as
+    /// common ASR spellings of the name.
+    #[arg(long = "wakeword")]
+    pub wakewords: Vec<String>,
+    /// Agreement of at most this many words is a backchannel (continue).
+    #[arg(long, default_value_t = 2)]
+    pub backchannel_max_words: usize,
+    /// Disruptive interruptions earlier than this (seconds) get ack-and-wrap-up.
+    #[arg(long, default_value_t = 5.0)]
+    pub wrap_up_before: f64,
 }
 
 #[derive(Subcommand, Debug)]
