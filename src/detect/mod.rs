@@ -1,6 +1,7 @@
 //! Detection: the rules that decide an overlap before (or instead of) the intent classifier —
 //! wakewords, the finish-up window at the end of a turn, and the minimum elapsed time.
 
+pub mod vad;
 mod wakeword;
 
 pub use wakeword::WakewordSpotter;
