@@ -3,5 +3,7 @@
 
 pub mod acoustic;
 pub mod audio;
+pub mod lexical;
+pub mod summary;
 pub mod text;
 pub mod timing;

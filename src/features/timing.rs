@@ -90,3 +90,33 @@ mod tests {
         assert_eq!(c.word_start(9), 2.0);
     }
 }
+
+/// Number of timing features.
+pub const N_TIMING: usize = 6;
+
+/// The timing features of one interruption, on fixed scales: elapsed s / 10, remaining s / 10,
+/// overlap duration s / 3 (0 when unknown), user word count / 10, robot speaking rate words/s / 3,
+/// fraction of the robot's words already said.
+pub fn timing_features(
+    elapsed_s: f64,
+    remaining_s: f64,
+    overlap_s: Option<f64>,
+    user_words: usize,
+    words_per_s: f64,
+    said_words: usize,
+    total_words: usize,
+) -> [f32; N_TIMING] {
+    let clip = |x: f64| x.clamp(0.0, 100.0) as f32;
+    [
+        clip(elapsed_s / 10.0),
+        clip(remaining_s / 10.0),
+        clip(overlap_s.unwrap_or(0.0) / 3.0),
+        clip(user_words as f64 / 10.0),
+        clip(words_per_s / 3.0),
+        if total_words == 0 {
+            0.0
+        } else {
+            said_words as f32 / total_words as f32
+        },
+    ]
+}
