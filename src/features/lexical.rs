@@ -214,7 +214,7 @@ impl LexicalEncoder {
         let unsaid_head = &unsaid_ids[..n_unsaid];
         let mut ids = Vec::with_capacity(c.max_len);
         let mut type_ids = Vec::with_capacity(c.max_len);
-        let mut push = |slice: &[u32], t: u32, ids: &mut Vec<u32>, type_ids: &mut Vec<u32>| {
+        let push = |slice: &[u32], t: u32, ids: &mut Vec<u32>, type_ids: &mut Vec<u32>| {
             ids.extend_from_slice(slice);
             type_ids.extend(std::iter::repeat_n(t, slice.len()));
         };

@@ -64,33 +64,6 @@ pub fn speaking_time(words: usize, rate: f64) -> f64 {
     words as f64 / rate
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn rate_clock() {
-        let c = SpeechClock::Rate(3.0);
-        assert_eq!(c.said_words(2.0, 20), 6);
-        assert_eq!(c.said_words(100.0, 20), 20);
-        assert_eq!(c.said_words(-1.0, 20), 0);
-        assert!((c.remaining_s(2.0, 6, 20) - 14.0 / 3.0).abs() < 1e-12);
-    }
-
-    #[test]
-    fn word_time_clock() {
-        let c = SpeechClock::WordTimes {
-            starts: vec![0.0, 0.4, 0.9, 1.5],
-            end: 2.0,
-        };
-        assert_eq!(c.said_words(0.5, 4), 2);
-        assert_eq!(c.said_words(0.4, 4), 1);
-        assert!((c.remaining_s(0.5, 2, 4) - 1.5).abs() < 1e-12);
-        assert_eq!(c.word_start(2), 0.9);
-        assert_eq!(c.word_start(9), 2.0);
-    }
-}
-
 /// Number of timing features.
 pub const N_TIMING: usize = 6;
 
@@ -119,4 +92,31 @@ pub fn timing_features(
             said_words as f32 / total_words as f32
         },
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rate_clock() {
+        let c = SpeechClock::Rate(3.0);
+        assert_eq!(c.said_words(2.0, 20), 6);
+        assert_eq!(c.said_words(100.0, 20), 20);
+        assert_eq!(c.said_words(-1.0, 20), 0);
+        assert!((c.remaining_s(2.0, 6, 20) - 14.0 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn word_time_clock() {
+        let c = SpeechClock::WordTimes {
+            starts: vec![0.0, 0.4, 0.9, 1.5],
+            end: 2.0,
+        };
+        assert_eq!(c.said_words(0.5, 4), 2);
+        assert_eq!(c.said_words(0.4, 4), 1);
+        assert!((c.remaining_s(0.5, 2, 4) - 1.5).abs() < 1e-12);
+        assert_eq!(c.word_start(2), 0.9);
+        assert_eq!(c.word_start(9), 2.0);
+    }
 }
