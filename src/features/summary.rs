@@ -120,13 +120,13 @@ pub fn summarize(frames: &[Frame], robot_level_db: Option<f32>) -> Option<Acoust
         let b = ((k + 1) * n / N_TOKENS).max(a + 1).min(n);
         let seg = &frames[a..b];
         let m = seg.len() as f32;
-        for band in 0..BANDS {
-            let per = N_MELS / BANDS;
+        let per = N_MELS / BANDS;
+        for (band, slot) in tok[..BANDS].iter_mut().enumerate() {
             let sum: f32 = seg
                 .iter()
                 .map(|f| f.log_mel[band * per..(band + 1) * per].iter().sum::<f32>())
                 .sum();
-            tok[band] = (sum / (m * per as f32) + 8.0) / 4.0;
+            *slot = (sum / (m * per as f32) + 8.0) / 4.0;
         }
         let (e_mean, e_std) = mean_std(seg.iter().map(|f| f.energy_db));
         tok[20] = (e_mean + 40.0) / 20.0;
