@@ -49,6 +49,7 @@ pub mod eval;
 pub mod features;
 pub mod pipeline;
 pub mod policy;
+pub mod render;
 pub mod respond;
 pub mod session;
 

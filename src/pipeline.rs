@@ -24,11 +24,7 @@ pub struct Query {
 }
 
 impl Query {
-    pub fn new(
-        robot_text: impl Into<String>,
-        elapsed_s: f64,
-        user_text: impl Into<String>,
-    ) -> Query {
+    pub fn new(robot_text: impl Into<String>, elapsed_s: f64, user_text: impl Into<String>) -> Query {
         Query {
             context: String::new(),
             history: Vec::new(),
@@ -111,11 +107,7 @@ impl Decider {
         Decider::with_config(classifier, DetectConfig::default(), PolicyConfig::default())
     }
 
-    pub fn with_config(
-        classifier: Box<dyn Classifier>,
-        detect: DetectConfig,
-        policy: PolicyConfig,
-    ) -> Decider {
+    pub fn with_config(classifier: Box<dyn Classifier>, detect: DetectConfig, policy: PolicyConfig) -> Decider {
         Decider {
             detector: Detector::new(detect),
             policy: Policy::new(policy),
@@ -139,13 +131,8 @@ impl Decider {
     fn decide_inner(&self, q: &Query, always_classify: bool) -> Result<Decision, ClassifyError> {
         let words = robot_words(&q.robot_text);
         let clock = SpeechClock::Rate(self.words_per_s);
-        let said = q
-            .said_words
-            .unwrap_or_else(|| clock.said_words(q.elapsed_s, words.len()))
-            .min(words.len());
-        let remaining = q
-            .remaining_s
-            .unwrap_or_else(|| clock.remaining_s(q.elapsed_s, said, words.len()));
+        let said = q.said_words.unwrap_or_else(|| clock.said_words(q.elapsed_s, words.len())).min(words.len());
+        let remaining = q.remaining_s.unwrap_or_else(|| clock.remaining_s(q.elapsed_s, said, words.len()));
         let user_words = counted_words(&q.user_text);
         let detection = self.detector.detect(&q.user_text, q.elapsed_s, remaining);
         let classify = || {
@@ -172,22 +159,10 @@ impl Decider {
             None => {
                 let probs = classify()?;
                 let strategy = self.policy.choose(probs.top().0, user_words, q.elapsed_s);
-                (
-                    Some(probs),
-                    strategy,
-                    DecidedBy::Classifier(self.classifier.name().to_string()),
-                )
+                (Some(probs), strategy, DecidedBy::Classifier(self.classifier.name().to_string()))
             }
         };
-        Ok(Decision {
-            detection,
-            probs,
-            strategy,
-            decided_by,
-            said_words: said,
-            remaining_s: remaining,
-            user_words,
-        })
+        Ok(Decision { detection, probs, strategy, decided_by, said_words: said, remaining_s: remaining, user_words })
     }
 }
 
@@ -199,14 +174,10 @@ mod tests {
     #[test]
     fn rules_then_policy() {
         let d = Decider::new(Box::new(RulesClassifier));
-        let text = "Next, I suggest the parachute. It can serve as a shelter and a signal, and it is light to carry around.";
-        let dec = d
-            .decide(&Query {
-                said_words: Some(5),
-                remaining_s: Some(5.0),
-                ..Query::new(text, 1.7, "yeah")
-            })
-            .unwrap();
+        let text =
+            "Next, I suggest the parachute. It can serve as a shelter and a signal, and it is light to carry around.";
+        let dec =
+            d.decide(&Query { said_words: Some(5), remaining_s: Some(5.0), ..Query::new(text, 1.7, "yeah") }).unwrap();
         assert_eq!(dec.strategy, Strategy::Continue);
         assert_eq!(dec.decided_by, DecidedBy::Classifier("rules".into()));
         let dec = d.decide(&Query::new(text, 1.7, "Luna stop")).unwrap();
@@ -214,16 +185,8 @@ mod tests {
         assert_eq!(dec.decided_by, DecidedBy::Rule);
         assert_eq!(dec.intent(), Some(Intent::Disruptive));
         let dec = d.decide(&Query::new(text, 6.5, "no")).unwrap();
-        assert_eq!(
-            dec.strategy,
-            Strategy::FinishUp,
-            "21 words at 3/s: 0.5 s left"
-        );
+        assert_eq!(dec.strategy, Strategy::FinishUp, "21 words at 3/s: 0.5 s left");
         assert_eq!(dec.intent(), None);
-        assert!(d
-            .decide_with_intent(&Query::new(text, 6.5, "no"))
-            .unwrap()
-            .intent()
-            .is_some());
+        assert!(d.decide_with_intent(&Query::new(text, 6.5, "no")).unwrap().intent().is_some());
     }
 }

@@ -14,19 +14,11 @@ fn root() -> PathBuf {
 }
 
 fn run(args: &[&str]) -> Output {
-    bin()
-        .args(args)
-        .current_dir(root())
-        .output()
-        .expect("binary runs")
+    bin().args(args).current_dir(root()).output().expect("binary runs")
 }
 
 fn stdout_json(out: &Output) -> Value {
-    assert!(
-        out.status.success(),
-        "failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).expect("one JSON object")
 }
 
@@ -42,16 +34,7 @@ const ROBOT: &str = "Great! The flashlight is now on our list. Next, I suggest t
 
 #[test]
 fn classify_json_has_the_contract_keys() {
-    let out = run(&[
-        "classify",
-        "--robot-text",
-        ROBOT,
-        "--elapsed",
-        "3.3",
-        "--user-text",
-        "okay",
-        "--json",
-    ]);
+    let out = run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.3", "--user-text", "okay", "--json"]);
     let v = stdout_json(&out);
     assert_eq!(v["intent"], "cooperative-agreement");
     assert_eq!(v["strategy"], "continue");
@@ -77,10 +60,7 @@ fn classify_rules_and_overrides() {
         "Luna, stop!",
         "--json",
     ]));
-    assert_eq!(
-        (wake["strategy"].as_str(), wake["decided_by"].as_str()),
-        (Some("yield-immediately"), Some("rule"))
-    );
+    assert_eq!((wake["strategy"].as_str(), wake["decided_by"].as_str()), (Some("yield-immediately"), Some("rule")));
     let name = stdout_json(&run(&[
         "classify",
         "--robot-text",
@@ -179,16 +159,8 @@ fn classify_rules_and_overrides() {
         "--json",
     ]));
     assert_eq!(wrap["strategy"], "yield-immediately");
-    let empty = stdout_json(&run(&[
-        "classify",
-        "--robot-text",
-        ROBOT,
-        "--elapsed",
-        "3.0",
-        "--user-text",
-        "",
-        "--json",
-    ]));
+    let empty =
+        stdout_json(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.0", "--user-text", "", "--json"]));
     assert_eq!(
         (empty["strategy"].as_str(), empty["decided_by"].as_str()),
         (Some("ignore"), Some("rule")),
@@ -199,40 +171,16 @@ fn classify_rules_and_overrides() {
 #[test]
 fn classify_huge_transcript_is_decided() {
     let long = "and then we could maybe also think about the water ".repeat(1000); // 10,000 words
-    let v = stdout_json(&run(&[
-        "classify",
-        "--robot-text",
-        ROBOT,
-        "--elapsed",
-        "3.0",
-        "--user-text",
-        &long,
-        "--json",
-    ]));
+    let v = stdout_json(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.0", "--user-text", &long, "--json"]));
     assert_eq!(v["user_words"], 10_000);
     assert!(v["strategy"].is_string());
 }
 
 #[test]
 fn eval_json_on_fixture() {
-    let v = stdout_json(&run(&[
-        "eval",
-        "--data",
-        "tests/fixtures/cases.jsonl",
-        "--classifier",
-        "rules",
-        "--json",
-    ]));
-    for key in [
-        "n",
-        "accuracy",
-        "macro_f1",
-        "per_class",
-        "confusion",
-        "policy_success",
-        "stop_detection",
-        "latency_ms",
-    ] {
+    let v = stdout_json(&run(&["eval", "--data", "tests/fixtures/cases.jsonl", "--classifier", "rules", "--json"]));
+    for key in ["n", "accuracy", "macro_f1", "per_class", "confusion", "policy_success", "stop_detection", "latency_ms"]
+    {
         assert!(v.get(key).is_some(), "missing {key}");
     }
     assert_eq!(v["n"], 16);
@@ -253,11 +201,7 @@ fn eval_json_on_fixture() {
 /// strategies decided ("|continue").
 fn action_sequence(script: &str) -> Vec<String> {
     let out = run(&["simulate", script, "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8(out.stdout)
         .unwrap()
         .lines()
@@ -323,10 +267,7 @@ fn simulate_cooking_coach_exact_actions() {
 fn simulate_readable_timeline() {
     let out = run(&["simulate", "data/sessions/desert-survival.json"]);
     let text = String::from_utf8(out.stdout).unwrap();
-    assert!(
-        text.contains("speak (WrapUp): \"Let me finish my thought."),
-        "{text}"
-    );
+    assert!(text.contains("speak (WrapUp): \"Let me finish my thought."), "{text}");
     assert!(text.contains("DETECT    wakeword \"luna\""));
 }
 
@@ -340,123 +281,45 @@ fn assert_bad_input(out: &Output, names: &str) {
 #[test]
 fn bad_case_files_exit_2_naming_file_line_and_field() {
     let good = r#"{"id":"a","robot_text":"one two three","elapsed_s":1,"user_text":"u","label":"disruptive"}"#;
-    let malformed = temp_file(
-        "malformed.jsonl",
-        format!("{good}\n{{\"id\": \"b\", \n").as_bytes(),
-    );
-    assert_bad_input(
-        &run(&["eval", "--data", malformed.to_str().unwrap()]),
-        "malformed.jsonl:2: not valid JSON",
-    );
-    let missing = temp_file(
-        "missing.jsonl",
-        br#"{"id":"a","robot_text":"one two","user_text":"u"}"#,
-    );
+    let malformed = temp_file("malformed.jsonl", format!("{good}\n{{\"id\": \"b\", \n").as_bytes());
+    assert_bad_input(&run(&["eval", "--data", malformed.to_str().unwrap()]), "malformed.jsonl:2: not valid JSON");
+    let missing = temp_file("missing.jsonl", br#"{"id":"a","robot_text":"one two","user_text":"u"}"#);
     assert_bad_input(
         &run(&["eval", "--data", missing.to_str().unwrap()]),
         "missing.jsonl:1: field `elapsed_s`: missing",
     );
-    let negative = temp_file(
-        "negative.jsonl",
-        br#"{"id":"a","robot_text":"one two","elapsed_s":-2,"user_text":"u"}"#,
-    );
-    assert_bad_input(
-        &run(&["eval", "--data", negative.to_str().unwrap()]),
-        "field `elapsed_s`",
-    );
+    let negative = temp_file("negative.jsonl", br#"{"id":"a","robot_text":"one two","elapsed_s":-2,"user_text":"u"}"#);
+    assert_bad_input(&run(&["eval", "--data", negative.to_str().unwrap()]), "field `elapsed_s`");
     let mut bytes = good.as_bytes().to_vec();
     bytes.extend_from_slice(b"\n{\"id\":\"b\",\"user_text\":\"\xc3\x28\"}\n");
     let binary = temp_file("binary.jsonl", &bytes);
-    assert_bad_input(
-        &run(&["eval", "--data", binary.to_str().unwrap()]),
-        "binary.jsonl:2: not valid UTF-8",
-    );
-    let unlabelled = temp_file(
-        "unlabelled.jsonl",
-        br#"{"id":"q7","robot_text":"one two","elapsed_s":1,"user_text":"u"}"#,
-    );
-    assert_bad_input(
-        &run(&["eval", "--data", unlabelled.to_str().unwrap()]),
-        "\"q7\" has no label",
-    );
-    assert_bad_input(
-        &run(&["eval", "--data", "no/such/file.jsonl"]),
-        "no/such/file.jsonl",
-    );
+    assert_bad_input(&run(&["eval", "--data", binary.to_str().unwrap()]), "binary.jsonl:2: not valid UTF-8");
+    let unlabelled =
+        temp_file("unlabelled.jsonl", br#"{"id":"q7","robot_text":"one two","elapsed_s":1,"user_text":"u"}"#);
+    assert_bad_input(&run(&["eval", "--data", unlabelled.to_str().unwrap()]), "\"q7\" has no label");
+    assert_bad_input(&run(&["eval", "--data", "no/such/file.jsonl"]), "no/such/file.jsonl");
     let empty = temp_file("empty.jsonl", b"");
-    assert_bad_input(
-        &run(&["eval", "--data", empty.to_str().unwrap()]),
-        "empty.jsonl",
-    );
+    assert_bad_input(&run(&["eval", "--data", empty.to_str().unwrap()]), "empty.jsonl");
 }
 
 #[test]
 fn bad_arguments_exit_2() {
+    assert_bad_input(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "NaN", "--user-text", "x"]), "--elapsed");
+    assert_bad_input(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "-1", "--user-text", "x"]), "--elapsed");
     assert_bad_input(
-        &run(&[
-            "classify",
-            "--robot-text",
-            ROBOT,
-            "--elapsed",
-            "NaN",
-            "--user-text",
-            "x",
-        ]),
-        "--elapsed",
-    );
-    assert_bad_input(
-        &run(&[
-            "classify",
-            "--robot-text",
-            ROBOT,
-            "--elapsed",
-            "-1",
-            "--user-text",
-            "x",
-        ]),
-        "--elapsed",
-    );
-    assert_bad_input(
-        &run(&[
-            "classify",
-            "--robot-text",
-            ROBOT,
-            "--elapsed",
-            "1",
-            "--user-text",
-            "x",
-            "--said-words",
-            "99",
-        ]),
+        &run(&["classify", "--robot-text", ROBOT, "--elapsed", "1", "--user-text", "x", "--said-words", "99"]),
         "--said-words",
     );
-    assert_bad_input(
-        &run(&[
-            "classify",
-            "--robot-text",
-            "  ",
-            "--elapsed",
-            "1",
-            "--user-text",
-            "x",
-        ]),
-        "--robot-text",
-    );
-    assert_bad_input(
-        &run(&["classify", "--robot-text", ROBOT, "--user-text", "x"]),
-        "--elapsed",
-    );
+    assert_bad_input(&run(&["classify", "--robot-text", "  ", "--elapsed", "1", "--user-text", "x"]), "--robot-text");
+    assert_bad_input(&run(&["classify", "--robot-text", ROBOT, "--user-text", "x"]), "--elapsed");
     assert_bad_input(&run(&["frobnicate"]), "frobnicate");
-    let bad_script = temp_file("script.json", br#"{"turns": [{"robot": "hi there", "user": [{"at": -1, "duration_s": 1, "text": "x"}]}]}"#);
-    assert_bad_input(
-        &run(&["simulate", bad_script.to_str().unwrap()]),
+    let bad_script = temp_file(
         "script.json",
+        br#"{"turns": [{"robot": "hi there", "user": [{"at": -1, "duration_s": 1, "text": "x"}]}]}"#,
     );
+    assert_bad_input(&run(&["simulate", bad_script.to_str().unwrap()]), "script.json");
     let not_json = temp_file("notjson.json", b"\xff\xfe");
-    assert_bad_input(
-        &run(&["simulate", not_json.to_str().unwrap()]),
-        "notjson.json",
-    );
+    assert_bad_input(&run(&["simulate", not_json.to_str().unwrap()]), "notjson.json");
 }
 
 #[cfg(unix)]

@@ -12,9 +12,7 @@ fn signals() -> Vec<(&'static str, Vec<f32>)> {
     let n = 32_000;
     let mut seed = 12345u64;
     let mut rnd = move || {
-        seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
+        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         (seed >> 40) as f64 / (1u64 << 24) as f64 * 2.0 - 1.0
     };
     // a voiced, gliding harmonic "vowel" with breath noise and a pause
@@ -25,8 +23,7 @@ fn signals() -> Vec<(&'static str, Vec<f32>)> {
             let phase = 2.0
                 * std::f64::consts::PI
                 * (140.0 * t
-                    - 40.0 / (2.0 * std::f64::consts::PI * 1.5)
-                        * ((2.0 * std::f64::consts::PI * 1.5 * t).cos() - 1.0));
+                    - 40.0 / (2.0 * std::f64::consts::PI * 1.5) * ((2.0 * std::f64::consts::PI * 1.5 * t).cos() - 1.0));
             let _ = f0;
             let harmonics: f64 = (1..8).map(|h| (h as f64 * phase).sin() / h as f64).sum();
             let gate = if (0.9..1.2).contains(&t) { 0.0 } else { 1.0 };
@@ -34,9 +31,7 @@ fn signals() -> Vec<(&'static str, Vec<f32>)> {
         })
         .collect();
     let noise: Vec<f32> = (0..n).map(|_| (0.3 * rnd()) as f32).collect();
-    let quiet: Vec<f32> = (0..8000)
-        .map(|i| (0.001 * (i as f64 * 0.05).sin()) as f32)
-        .collect();
+    let quiet: Vec<f32> = (0..8000).map(|i| (0.001 * (i as f64 * 0.05).sin()) as f32).collect();
     vec![("vowel", vowel), ("noise", noise), ("quiet", quiet)]
 }
 
@@ -51,16 +46,9 @@ fn log_mel_and_energy_match_numpy_reference() {
         // Rust reads the same quantised file the reference reads
         let audio = read_wav(&wav).unwrap();
         let ours = frames(&audio.samples);
-        let out = Command::new("python3")
-            .arg(&script)
-            .arg(&wav)
-            .output()
-            .expect("python3 runs (install python3 and numpy)");
-        assert!(
-            out.status.success(),
-            "reference failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let out =
+            Command::new("python3").arg(&script).arg(&wav).output().expect("python3 runs (install python3 and numpy)");
+        assert!(out.status.success(), "reference failed: {}", String::from_utf8_lossy(&out.stderr));
         let reference: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         let ref_mel = reference["log_mel"].as_array().unwrap();
         let ref_energy = reference["energy_db"].as_array().unwrap();

@@ -17,22 +17,14 @@ impl Classifier for ModelColumn {
         "table3"
     }
     fn classify(&self, input: &Input<'_>) -> Result<Probs, ClassifyError> {
-        let intent: Intent =
-            input
-                .context
-                .parse()
-                .map_err(
-                    |e: bargein::classify::UnknownIntent| ClassifyError::Failed {
-                        name: "table3".into(),
-                        reason: e.to_string(),
-                    },
-                )?;
+        let intent: Intent = input.context.parse().map_err(|e: bargein::classify::UnknownIntent| {
+            ClassifyError::Failed { name: "table3".into(), reason: e.to_string() }
+        })?;
         Ok(Probs::certain(intent))
     }
 }
 
-const ROBOT: &str =
-    "Great! The flashlight is now on our list. Next, I suggest the parachute. It can be used as a \
+const ROBOT: &str = "Great! The flashlight is now on our list. Next, I suggest the parachute. It can be used as a \
      shelter and for signaling, and it weighs very little, so carrying it across the sand is easy. \
      After that we should talk about the mirror and the water.";
 
@@ -64,45 +56,13 @@ fn rows() -> Vec<Row> {
         r(Agreement, None, FinishUp, 2, "yeah okay", 8.0, 1.5),
         r(Assistance, None, FinishUp, 1, "the compass", 8.0, 1.2),
         r(Clarification, None, FinishUp, 1, "what percent", 8.0, 1.9),
-        r(
-            Disruptive,
-            None,
-            FinishUp,
-            9,
-            "what about the pistol then",
-            8.0,
-            0.8,
-        ),
+        r(Disruptive, None, FinishUp, 9, "what about the pistol then", 8.0, 0.8),
         // agreement
         r(Agreement, Some(Agreement), Continue, 12, "yeah", 6.0, 6.0),
-        r(
-            Agreement,
-            Some(Agreement),
-            AckAndContinue,
-            2,
-            "that's a good idea",
-            6.0,
-            6.0,
-        ),
-        r(
-            Agreement,
-            Some(Disruptive),
-            YieldImmediately,
-            2,
-            "oh go ahead and keep going",
-            7.0,
-            5.0,
-        ),
+        r(Agreement, Some(Agreement), AckAndContinue, 2, "that's a good idea", 6.0, 6.0),
+        r(Agreement, Some(Disruptive), YieldImmediately, 2, "oh go ahead and keep going", 7.0, 5.0),
         // assistance
-        r(
-            Assistance,
-            Some(Assistance),
-            AckAndContinue,
-            1,
-            "another thing I was thinking was jack knife",
-            6.0,
-            6.0,
-        ),
+        r(Assistance, Some(Assistance), AckAndContinue, 1, "another thing I was thinking was jack knife", 6.0, 6.0),
         // clarification
         r(
             Clarification,
@@ -113,72 +73,16 @@ fn rows() -> Vec<Row> {
             6.0,
             6.0,
         ),
-        r(
-            Clarification,
-            Some(Disruptive),
-            YieldImmediately,
-            1,
-            "what percent",
-            6.0,
-            6.0,
-        ),
+        r(Clarification, Some(Disruptive), YieldImmediately, 1, "what percent", 6.0, 6.0),
         // disruptive, wakeword not used
-        r(
-            Disruptive,
-            Some(Disruptive),
-            YieldImmediately,
-            17,
-            "how many states have capital punishment",
-            6.0,
-            6.0,
-        ),
-        r(
-            Disruptive,
-            Some(Disruptive),
-            AckAndWrapUp,
-            5,
-            "I do not think the cosmetic mirror is necessary",
-            3.0,
-            9.0,
-        ),
-        r(
-            Disruptive,
-            Some(Agreement),
-            AckAndContinue,
-            1,
-            "okay okay okay",
-            6.0,
-            6.0,
-        ),
-        r(
-            Disruptive,
-            Some(Assistance),
-            AckAndContinue,
-            1,
-            "the first aid kit",
-            6.0,
-            6.0,
-        ),
-        r(
-            Disruptive,
-            Some(Clarification),
-            ClarifyAndContinue,
-            3,
-            "is the pistol better than the knife",
-            6.0,
-            6.0,
-        ),
+        r(Disruptive, Some(Disruptive), YieldImmediately, 17, "how many states have capital punishment", 6.0, 6.0),
+        r(Disruptive, Some(Disruptive), AckAndWrapUp, 5, "I do not think the cosmetic mirror is necessary", 3.0, 9.0),
+        r(Disruptive, Some(Agreement), AckAndContinue, 1, "okay okay okay", 6.0, 6.0),
+        r(Disruptive, Some(Assistance), AckAndContinue, 1, "the first aid kit", 6.0, 6.0),
+        r(Disruptive, Some(Clarification), ClarifyAndContinue, 3, "is the pistol better than the knife", 6.0, 6.0),
         // the robot's LLM failed to format its answer and it fell back to its default handling;
         // the policy's choice for the model's type is clarify-and-continue
-        r(
-            Disruptive,
-            Some(Clarification),
-            ClarifyAndContinue,
-            1,
-            "why not the vodka",
-            6.0,
-            6.0,
-        ),
+        r(Disruptive, Some(Clarification), ClarifyAndContinue, 1, "why not the vodka", 6.0, 6.0),
         // disruptive, wakeword used
         r(
             Disruptive,
@@ -190,15 +94,7 @@ fn rows() -> Vec<Row> {
             6.0,
         ),
         // wakeword not heard by the ASR: the model took it for a backchannel
-        r(
-            Disruptive,
-            Some(Agreement),
-            Continue,
-            2,
-            "una wait",
-            6.0,
-            6.0,
-        ),
+        r(Disruptive, Some(Agreement), Continue, 2, "una wait", 6.0, 6.0),
     ]
 }
 
@@ -224,11 +120,7 @@ fn policy_picks_the_papers_handling_for_every_row() {
     assert_eq!(cases.len(), 111);
     for (row, case) in &cases {
         let d = decider.decide(&Query::from_case(case)).unwrap();
-        assert_eq!(
-            d.strategy, row.handling,
-            "row {:?}/{:?} {:?}",
-            row.coded, row.model, row.user_text
-        );
+        assert_eq!(d.strategy, row.handling, "row {:?}/{:?} {:?}", row.coded, row.model, row.user_text);
         match row.model {
             None => assert_eq!(d.decided_by, bargein::pipeline::DecidedBy::Rule),
             Some(m) => assert_eq!(d.intent(), Some(m)),

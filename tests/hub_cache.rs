@@ -14,30 +14,17 @@ fn hub_id_resolves_from_the_cache_offline() {
     std::fs::create_dir_all(repo.join("refs")).unwrap();
     std::fs::write(repo.join("refs").join("main"), commit).unwrap();
     std::fs::write(repo.join("refs").join("v1"), commit).unwrap();
-    let src =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/minilm-l6-tokenizer/tokenizer.json");
+    let src = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/minilm-l6-tokenizer/tokenizer.json");
     std::fs::copy(&src, snap.join("tokenizer.json")).unwrap();
     std::env::set_var("HF_HOME", &home);
     std::env::set_var("HF_HUB_OFFLINE", "1");
 
     let tok = load_tokenizer("bargein/tiny").unwrap();
     assert_eq!(tok.token_to_id("[CLS]"), Some(101));
-    assert_eq!(
-        resolve_file("bargein/tiny@v1", "tokenizer.json").unwrap(),
-        snap.join("tokenizer.json")
-    );
-    let err = resolve_file("bargein/tiny", "config.json")
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("bargein/tiny")
-            && err.contains("config.json")
-            && err.contains("HF_HUB_OFFLINE"),
-        "{err}"
-    );
-    let err = resolve_file("bargein/absent", "tokenizer.json")
-        .unwrap_err()
-        .to_string();
+    assert_eq!(resolve_file("bargein/tiny@v1", "tokenizer.json").unwrap(), snap.join("tokenizer.json"));
+    let err = resolve_file("bargein/tiny", "config.json").unwrap_err().to_string();
+    assert!(err.contains("bargein/tiny") && err.contains("config.json") && err.contains("HF_HUB_OFFLINE"), "{err}");
+    let err = resolve_file("bargein/absent", "tokenizer.json").unwrap_err().to_string();
     assert!(err.contains("bargein/absent"), "{err}");
     std::fs::remove_dir_all(&home).unwrap();
 }

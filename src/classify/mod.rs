@@ -24,12 +24,7 @@ pub enum Intent {
 
 impl Intent {
     /// All intents, in the fixed order of probability vectors and confusion matrices.
-    pub const ALL: [Intent; 4] = [
-        Intent::Agreement,
-        Intent::Assistance,
-        Intent::Clarification,
-        Intent::Disruptive,
-    ];
+    pub const ALL: [Intent; 4] = [Intent::Agreement, Intent::Assistance, Intent::Clarification, Intent::Disruptive];
 
     /// The label as written in case files and JSON.
     pub fn as_str(self) -> &'static str {
@@ -67,10 +62,7 @@ pub struct UnknownIntent(pub String);
 impl FromStr for Intent {
     type Err = UnknownIntent;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Intent::ALL
-            .into_iter()
-            .find(|i| i.as_str() == s.trim())
-            .ok_or_else(|| UnknownIntent(s.to_string()))
+        Intent::ALL.into_iter().find(|i| i.as_str() == s.trim()).ok_or_else(|| UnknownIntent(s.to_string()))
     }
 }
 
@@ -112,15 +104,7 @@ impl Probs {
 
     /// Label -> probability, for JSON output.
     pub fn to_map(&self) -> serde_json::Map<String, serde_json::Value> {
-        Intent::ALL
-            .iter()
-            .map(|i| {
-                (
-                    i.as_str().to_string(),
-                    serde_json::json!(round6(self.get(*i) as f64)),
-                )
-            })
-            .collect()
+        Intent::ALL.iter().map(|i| (i.as_str().to_string(), serde_json::json!(round6(self.get(*i) as f64)))).collect()
     }
 }
 
@@ -185,10 +169,7 @@ mod tests {
     fn labels_round_trip() {
         for i in Intent::ALL {
             assert_eq!(i.as_str().parse::<Intent>().unwrap(), i);
-            assert_eq!(
-                serde_json::to_string(&i).unwrap(),
-                format!("\"{}\"", i.as_str())
-            );
+            assert_eq!(serde_json::to_string(&i).unwrap(), format!("\"{}\"", i.as_str()));
         }
         assert!("agreement".parse::<Intent>().is_err());
     }

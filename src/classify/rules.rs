@@ -100,8 +100,8 @@ const AGREEMENT_PHRASES: &[&str] = &[
 ];
 
 const DISRUPT_START: &[&str] = &[
-    "no", "nope", "nah", "but", "wait", "stop", "actually", "hold", "hang", "enough", "listen",
-    "look", "skip", "next", "instead", "forget", "never", "except", "however", "although",
+    "no", "nope", "nah", "but", "wait", "stop", "actually", "hold", "hang", "enough", "listen", "look", "skip", "next",
+    "instead", "forget", "never", "except", "however", "although",
 ];
 
 const DISRUPT_PHRASES: &[&str] = &[
@@ -177,28 +177,24 @@ const REPEAT_REQUESTS: &[&str] = &[
     "meaning",
 ];
 
-const WH_WORDS: &[&str] = &[
-    "what", "which", "who", "whom", "whose", "where", "when", "why", "how", "huh",
-];
+const WH_WORDS: &[&str] = &["what", "which", "who", "whom", "whose", "where", "when", "why", "how", "huh"];
 
 const AUX_WORDS: &[&str] = &[
-    "is", "are", "was", "were", "do", "does", "did", "can", "could", "would", "should", "will",
-    "shall", "have", "has", "may", "isn't", "aren't", "don't", "doesn't", "didn't", "wasn't",
+    "is", "are", "was", "were", "do", "does", "did", "can", "could", "would", "should", "will", "shall", "have", "has",
+    "may", "isn't", "aren't", "don't", "doesn't", "didn't", "wasn't",
 ];
 
-const HESITATIONS: &[&str] = &[
-    "um", "uh", "er", "erm", "umm", "uhm", "called", "the", "a", "an", "like", "what's", "whats",
-];
+const HESITATIONS: &[&str] =
+    &["um", "uh", "er", "erm", "umm", "uhm", "called", "the", "a", "an", "like", "what's", "whats"];
 
 const STOPWORDS: &[&str] = &[
-    "the", "a", "an", "and", "or", "of", "to", "in", "on", "at", "for", "with", "is", "are", "was",
-    "were", "be", "it", "its", "it's", "that", "this", "these", "those", "i", "you", "we", "they",
-    "he", "she", "me", "my", "your", "our", "so", "do", "does", "did", "what", "which", "who",
-    "how", "why", "when", "where", "yeah", "yes", "no", "not", "oh", "okay", "ok", "just", "like",
-    "about", "then", "there", "here", "can", "could", "would", "should", "will", "um", "uh", "er",
-    "hmm", "right", "sure", "really", "mean", "one", "some", "any", "but", "if", "as", "by",
-    "from", "up", "out", "have", "has", "had", "get", "got", "go", "well", "all", "very", "too",
-    "also", "more", "than", "thing", "things", "that's", "what's", "i'm", "don't", "is", "be",
+    "the", "a", "an", "and", "or", "of", "to", "in", "on", "at", "for", "with", "is", "are", "was", "were", "be", "it",
+    "its", "it's", "that", "this", "these", "those", "i", "you", "we", "they", "he", "she", "me", "my", "your", "our",
+    "so", "do", "does", "did", "what", "which", "who", "how", "why", "when", "where", "yeah", "yes", "no", "not", "oh",
+    "okay", "ok", "just", "like", "about", "then", "there", "here", "can", "could", "would", "should", "will", "um",
+    "uh", "er", "hmm", "right", "sure", "really", "mean", "one", "some", "any", "but", "if", "as", "by", "from", "up",
+    "out", "have", "has", "had", "get", "got", "go", "well", "all", "very", "too", "also", "more", "than", "thing",
+    "things", "that's", "what's", "i'm", "don't", "is", "be",
 ];
 
 /// The rule-based classifier. Its weights are fixed, documented constants.
@@ -212,11 +208,7 @@ fn contains_phrase(text: &str, phrase: &str) -> bool {
 }
 
 fn content_words(words: &[String]) -> Vec<&str> {
-    words
-        .iter()
-        .map(String::as_str)
-        .filter(|w| !STOPWORDS.contains(w) && !FILLERS.contains(w) && w.len() > 1)
-        .collect()
+    words.iter().map(String::as_str).filter(|w| !STOPWORDS.contains(w) && !FILLERS.contains(w) && w.len() > 1).collect()
 }
 
 /// Crude stem so that "items" matches "item" and "flashlights" matches "flashlight".
@@ -241,19 +233,12 @@ impl RulesClassifier {
         let mut words = normalize_words(input.user_text);
         for i in (1..words.len()).rev() {
             let pair = format!("{} {}", words[i - 1], words[i]);
-            if matches!(
-                pair.as_str(),
-                "uh huh" | "mm hm" | "mm hmm" | "uh hum" | "m hm"
-            ) {
+            if matches!(pair.as_str(), "uh huh" | "mm hm" | "mm hmm" | "uh hum" | "m hm") {
                 words[i - 1] = "uh-huh".into();
                 words.remove(i);
             }
         }
-        let core: Vec<&str> = words
-            .iter()
-            .map(String::as_str)
-            .filter(|w| !FILLERS.contains(w))
-            .collect();
+        let core: Vec<&str> = words.iter().map(String::as_str).filter(|w| !FILLERS.contains(w)).collect();
         if core.is_empty() {
             s[AGR] += 1.0;
             return s;
@@ -269,19 +254,14 @@ impl RulesClassifier {
         // pure backchannel ("yeah", "mm-hm", "okay sure")
         let all_backchannel = core.iter().all(|w| BACKCHANNELS.contains(w));
         let impatient = core.len() >= 2
-            && core.windows(2).any(|p| {
-                p[0] == p[1] && matches!(p[0], "okay" | "ok" | "alright" | "fine" | "yes")
-            });
+            && core.windows(2).any(|p| p[0] == p[1] && matches!(p[0], "okay" | "ok" | "alright" | "fine" | "yes"));
         if impatient {
             s[DIS] += 3.0;
         } else if all_backchannel && core.len() <= 4 && !is_question {
             s[AGR] += 3.5;
         }
 
-        let agreement_hits = AGREEMENT_PHRASES
-            .iter()
-            .filter(|p| contains_phrase(&joined, p))
-            .count();
+        let agreement_hits = AGREEMENT_PHRASES.iter().filter(|p| contains_phrase(&joined, p)).count();
         if agreement_hits > 0 && !impatient {
             s[AGR] += 2.0 + 0.5 * agreement_hits.min(3) as f32;
         }
@@ -294,12 +274,11 @@ impl RulesClassifier {
         }
 
         let bare_no = matches!(first, "no" | "nope" | "nah")
-            && !core.iter().skip(1).take(3).any(|w| {
-                matches!(
-                    *w,
-                    "yeah" | "yes" | "that's" | "thats" | "fine" | "problem" | "worries"
-                )
-            });
+            && !core
+                .iter()
+                .skip(1)
+                .take(3)
+                .any(|w| matches!(*w, "yeah" | "yes" | "that's" | "thats" | "fine" | "problem" | "worries"));
         if bare_no {
             s[DIS] += 3.0;
         } else if DISRUPT_START.contains(&first) && !matches!(first, "no" | "nope" | "nah") {
@@ -308,40 +287,24 @@ impl RulesClassifier {
         if core.iter().take(3).any(|w| *w == "but") {
             s[DIS] += 1.5;
         }
-        let disrupt_hits = DISRUPT_PHRASES
-            .iter()
-            .filter(|p| contains_phrase(&joined, p))
-            .count();
+        let disrupt_hits = DISRUPT_PHRASES.iter().filter(|p| contains_phrase(&joined, p)).count();
         s[DIS] += 1.5 * disrupt_hits.min(3) as f32;
 
-        let repeat_hits = REPEAT_REQUESTS
-            .iter()
-            .filter(|p| contains_phrase(&joined, p))
-            .count();
+        let repeat_hits = REPEAT_REQUESTS.iter().filter(|p| contains_phrase(&joined, p)).count();
         if repeat_hits > 0 {
             s[CLA] += 2.5 + 0.5 * repeat_hits.min(2) as f32;
         }
 
         // lexical overlap with the robot's said and unsaid words
         let said: Vec<String> = input.said.iter().map(|w| normalize_word(w)).collect();
-        let unsaid_head: Vec<String> = input
-            .unsaid
-            .iter()
-            .take(12)
-            .map(|w| normalize_word(w))
-            .collect();
+        let unsaid_head: Vec<String> = input.unsaid.iter().take(12).map(|w| normalize_word(w)).collect();
         let said_stems: Vec<&str> = said.iter().map(|w| stem(w)).collect();
         let unsaid_stems: Vec<&str> = unsaid_head.iter().map(|w| stem(w)).collect();
         let content = content_words(&words);
         let n_content = content.len().max(1) as f32;
-        let in_said = content
-            .iter()
-            .filter(|w| said_stems.contains(&stem(w)))
-            .count() as f32;
-        let in_unsaid = content
-            .iter()
-            .filter(|w| unsaid_stems.contains(&stem(w)) && !said_stems.contains(&stem(w)))
-            .count() as f32;
+        let in_said = content.iter().filter(|w| said_stems.contains(&stem(w))).count() as f32;
+        let in_unsaid =
+            content.iter().filter(|w| unsaid_stems.contains(&stem(w)) && !said_stems.contains(&stem(w))).count() as f32;
 
         if is_question {
             s[CLA] += 1.5;
@@ -359,15 +322,8 @@ impl RulesClassifier {
             if in_unsaid > 0.0 && in_unsaid / n_content >= 0.5 {
                 s[ASS] += 3.0; // completes what the robot was about to say
             }
-            let hesitating = said
-                .iter()
-                .rev()
-                .take(2)
-                .any(|w| HESITATIONS.contains(&w.as_str()))
-                || input
-                    .said
-                    .last()
-                    .is_some_and(|w| w.ends_with("...") || w.ends_with('-'));
+            let hesitating = said.iter().rev().take(2).any(|w| HESITATIONS.contains(&w.as_str()))
+                || input.said.last().is_some_and(|w| w.ends_with("...") || w.ends_with('-'));
             if hesitating && !content.is_empty() && core.len() <= 5 && !bare_no {
                 s[ASS] += 2.5; // supplies the word the robot is searching for
             }

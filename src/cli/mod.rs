@@ -92,6 +92,43 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Synthesise the user utterances of a case file as WAVs (espeak-ng), with robot crosstalk
+    /// and noise, and record the true speech onsets.
+    Render {
+        /// JSONL case file.
+        #[arg(long)]
+        data: PathBuf,
+        /// Output folder: WAVs, rendered.jsonl (cases with `audio` and `render`), negatives.jsonl.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Render only the first N cases.
+        #[arg(long)]
+        limit: Option<usize>,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Also render N robot-only and N noise-only clips (for false-onset rates).
+        #[arg(long, default_value_t = 0)]
+        negatives: usize,
+        /// Length of each negative clip, seconds.
+        #[arg(long, default_value_t = 30.0)]
+        negative_seconds: f64,
+        /// SNR of the negative clips, dB.
+        #[arg(long, default_value_t = 10.0)]
+        negative_snr: f32,
+    },
+    /// Score the VAD's overlap onsets on rendered audio (see `render`).
+    EvalVad {
+        /// rendered.jsonl from `render`.
+        #[arg(long)]
+        data: PathBuf,
+        /// negatives.jsonl from `render --negatives`.
+        #[arg(long)]
+        negatives: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Replay a scripted conversation and print the timeline.
     Simulate {
         /// Script file (JSON), e.g. data/sessions/desert-survival.json.
@@ -113,18 +150,12 @@ pub struct Failure {
 
 /// Bad input or usage: exit code 2.
 pub fn bad(error: impl Into<anyhow::Error>) -> Failure {
-    Failure {
-        code: 2,
-        error: error.into(),
-    }
+    Failure { code: 2, error: error.into() }
 }
 
 /// Internal failure: exit code 1.
 pub fn internal(error: impl Into<anyhow::Error>) -> Failure {
-    Failure {
-        code: 1,
-        error: error.into(),
-    }
+    Failure { code: 1, error: error.into() }
 }
 
 pub fn run() -> i32 {

@@ -16,23 +16,11 @@ pub const MAX_LINE_BYTES: usize = 16 << 20;
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("{path}:{line}: {reason}")]
-    Line {
-        path: PathBuf,
-        line: usize,
-        reason: String,
-    },
+    Line { path: PathBuf, line: usize, reason: String },
     #[error("{path}:{line}: field `{field}`: {reason}")]
-    Field {
-        path: PathBuf,
-        line: usize,
-        field: String,
-        reason: String,
-    },
+    Field { path: PathBuf, line: usize, field: String, reason: String },
     #[error("{path}: {reason}")]
     File { path: PathBuf, reason: String },
 }
@@ -95,11 +83,7 @@ impl Case {
         let total = robot_words(&self.robot_text).len();
         match self.remaining_s {
             Some(r) => r,
-            None => SpeechClock::Rate(words_per_s).remaining_s(
-                self.elapsed_s,
-                self.said_words_at(words_per_s),
-                total,
-            ),
+            None => SpeechClock::Rate(words_per_s).remaining_s(self.elapsed_s, self.said_words_at(words_per_s), total),
         }
     }
 
@@ -121,10 +105,7 @@ impl Case {
             m.insert("context".into(), Value::from(self.context.clone()));
         }
         if !self.history.is_empty() {
-            m.insert(
-                "history".into(),
-                serde_json::to_value(&self.history).expect("turns serialise"),
-            );
+            m.insert("history".into(), serde_json::to_value(&self.history).expect("turns serialise"));
         }
         m.insert("robot_text".into(), Value::from(self.robot_text.clone()));
         m.insert("elapsed_s".into(), Value::from(self.elapsed_s));
@@ -142,11 +123,8 @@ impl Case {
             m.insert("label".into(), Value::from(l.as_str()));
         }
         if let Some(s) = self.soft_label {
-            let sl: Map<String, Value> = Intent::ALL
-                .iter()
-                .zip(s)
-                .map(|(i, p)| (i.as_str().to_string(), Value::from(p as f64)))
-                .collect();
+            let sl: Map<String, Value> =
+                Intent::ALL.iter().zip(s).map(|(i, p)| (i.as_str().to_string(), Value::from(p as f64))).collect();
             m.insert("soft_label".into(), Value::Object(sl));
         }
         for (k, v) in &self.extra {
@@ -184,28 +162,17 @@ pub fn parse_case(text: &str, path: &Path, line: usize) -> Result<Case, DataErro
         reason: format!("not valid JSON: {e}"),
     })?;
     let Value::Object(mut obj) = value else {
-        return Err(DataError::Line {
-            path: path.to_path_buf(),
-            line,
-            reason: "expected a JSON object".into(),
-        });
+        return Err(DataError::Line { path: path.to_path_buf(), line, reason: "expected a JSON object".into() });
     };
-    let take_string = |obj: &mut Map<String, Value>,
-                       field: &str,
-                       required: bool|
-     -> Result<Option<String>, DataError> {
-        match obj.remove(field) {
-            None | Some(Value::Null) if required => {
-                Err(field_err(field, "missing (required)".into()))
+    let take_string =
+        |obj: &mut Map<String, Value>, field: &str, required: bool| -> Result<Option<String>, DataError> {
+            match obj.remove(field) {
+                None | Some(Value::Null) if required => Err(field_err(field, "missing (required)".into())),
+                None | Some(Value::Null) => Ok(None),
+                Some(Value::String(s)) => Ok(Some(s)),
+                Some(other) => Err(field_err(field, format!("expected a string, got {}", kind(&other)))),
             }
-            None | Some(Value::Null) => Ok(None),
-            Some(Value::String(s)) => Ok(Some(s)),
-            Some(other) => Err(field_err(
-                field,
-                format!("expected a string, got {}", kind(&other)),
-            )),
-        }
-    };
+        };
     let id = take_string(&mut obj, "id", true)?.unwrap_or_default();
     if id.trim().is_empty() {
         return Err(field_err("id", "must not be empty".into()));
@@ -218,63 +185,38 @@ pub fn parse_case(text: &str, path: &Path, line: usize) -> Result<Case, DataErro
     let context = take_string(&mut obj, "context", false)?.unwrap_or_default();
     let audio = take_string(&mut obj, "audio", false)?;
     let label = take_string(&mut obj, "label", false)?
-        .map(|l| {
-            l.parse::<Intent>()
-                .map_err(|e| field_err("label", e.to_string()))
-        })
+        .map(|l| l.parse::<Intent>().map_err(|e| field_err("label", e.to_string())))
         .transpose()?;
 
-    let number =
-        |v: Option<Value>, field: &str, required: bool| -> Result<Option<f64>, DataError> {
-            match v {
-                None | Some(Value::Null) if required => {
-                    Err(field_err(field, "missing (required)".into()))
+    let number = |v: Option<Value>, field: &str, required: bool| -> Result<Option<f64>, DataError> {
+        match v {
+            None | Some(Value::Null) if required => Err(field_err(field, "missing (required)".into())),
+            None | Some(Value::Null) => Ok(None),
+            Some(Value::Number(n)) => {
+                let x = n.as_f64().ok_or_else(|| field_err(field, "not a finite number".into()))?;
+                if !x.is_finite() || x < 0.0 {
+                    return Err(field_err(field, format!("must be a finite number >= 0, got {x}")));
                 }
-                None | Some(Value::Null) => Ok(None),
-                Some(Value::Number(n)) => {
-                    let x = n
-                        .as_f64()
-                        .ok_or_else(|| field_err(field, "not a finite number".into()))?;
-                    if !x.is_finite() || x < 0.0 {
-                        return Err(field_err(
-                            field,
-                            format!("must be a finite number >= 0, got {x}"),
-                        ));
-                    }
-                    Ok(Some(x))
-                }
-                Some(other) => Err(field_err(
-                    field,
-                    format!("expected a number, got {}", kind(&other)),
-                )),
+                Ok(Some(x))
             }
-        };
+            Some(other) => Err(field_err(field, format!("expected a number, got {}", kind(&other)))),
+        }
+    };
     let elapsed_s = number(obj.remove("elapsed_s"), "elapsed_s", true)?.unwrap_or_default();
     let remaining_s = number(obj.remove("remaining_s"), "remaining_s", false)?;
     let said_words = match obj.remove("said_words") {
         None | Some(Value::Null) => None,
         Some(Value::Number(n)) => {
-            let w = n.as_u64().ok_or_else(|| {
-                field_err(
-                    "said_words",
-                    format!("expected a non-negative integer, got {n}"),
-                )
-            })?;
+            let w = n
+                .as_u64()
+                .ok_or_else(|| field_err("said_words", format!("expected a non-negative integer, got {n}")))?;
             let total = robot_words(&robot_text).len() as u64;
             if w > total {
-                return Err(field_err(
-                    "said_words",
-                    format!("{w} is more than the {total} words of robot_text"),
-                ));
+                return Err(field_err("said_words", format!("{w} is more than the {total} words of robot_text")));
             }
             Some(w as usize)
         }
-        Some(other) => {
-            return Err(field_err(
-                "said_words",
-                format!("expected an integer, got {}", kind(&other)),
-            ))
-        }
+        Some(other) => return Err(field_err("said_words", format!("expected an integer, got {}", kind(&other)))),
     };
     let history = match obj.remove("history") {
         None | Some(Value::Null) => Vec::new(),
@@ -286,68 +228,40 @@ pub fn parse_case(text: &str, path: &Path, line: usize) -> Result<Case, DataErro
                 let role = match role {
                     Some("robot") => Role::Robot,
                     Some("user") => Role::User,
-                    _ => {
-                        return Err(field_err(
-                            "history",
-                            format!("turn {i}: `role` must be \"robot\" or \"user\""),
-                        ))
-                    }
+                    _ => return Err(field_err("history", format!("turn {i}: `role` must be \"robot\" or \"user\""))),
                 };
                 let Some(text) = text else {
-                    return Err(field_err(
-                        "history",
-                        format!("turn {i}: `text` must be a string"),
-                    ));
+                    return Err(field_err("history", format!("turn {i}: `text` must be a string")));
                 };
-                out.push(Turn {
-                    role,
-                    text: text.to_string(),
-                });
+                out.push(Turn { role, text: text.to_string() });
             }
             out
         }
-        Some(other) => {
-            return Err(field_err(
-                "history",
-                format!("expected a list of turns, got {}", kind(&other)),
-            ))
-        }
+        Some(other) => return Err(field_err("history", format!("expected a list of turns, got {}", kind(&other)))),
     };
     let soft_label = match obj.remove("soft_label") {
         None | Some(Value::Null) => None,
         Some(Value::Object(m)) => {
             let mut p = [0.0f32; 4];
             for (k, v) in m {
-                let intent: Intent = k.parse().map_err(|e: crate::classify::UnknownIntent| {
-                    field_err("soft_label", e.to_string())
-                })?;
+                let intent: Intent =
+                    k.parse().map_err(|e: crate::classify::UnknownIntent| field_err("soft_label", e.to_string()))?;
                 let x = v
                     .as_f64()
                     .filter(|x| x.is_finite() && (0.0..=1.0).contains(x))
-                    .ok_or_else(|| {
-                        field_err(
-                            "soft_label",
-                            format!("probability of {k} must be a number in [0, 1]"),
-                        )
-                    })?;
+                    .ok_or_else(|| field_err("soft_label", format!("probability of {k} must be a number in [0, 1]")))?;
                 p[intent.index()] = x as f32;
             }
             let sum: f32 = p.iter().sum();
             if (sum - 1.0).abs() > 1e-3 {
-                return Err(field_err(
-                    "soft_label",
-                    format!("probabilities sum to {sum}, not 1"),
-                ));
+                return Err(field_err("soft_label", format!("probabilities sum to {sum}, not 1")));
             }
             Some(p)
         }
         Some(other) => {
             return Err(field_err(
                 "soft_label",
-                format!(
-                    "expected an object label -> probability, got {}",
-                    kind(&other)
-                ),
+                format!("expected an object label -> probability, got {}", kind(&other)),
             ))
         }
     };
@@ -417,10 +331,7 @@ pub fn parse_cases(bytes: &[u8], path: &Path) -> Result<Vec<Case>, DataError> {
 /// Reads a case file.
 pub fn read_cases(path: impl AsRef<Path>) -> Result<Vec<Case>, DataError> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| DataError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(|source| DataError::Io { path: path.to_path_buf(), source })?;
     parse_cases(&bytes, path)
 }
 
@@ -438,23 +349,15 @@ pub fn write_cases(path: impl AsRef<Path>, cases: &[Case]) -> Result<(), DataErr
 /// reader never sees half a file and a crash never leaves one.
 pub fn atomic_write(path: impl AsRef<Path>, bytes: &[u8]) -> Result<(), DataError> {
     let path = path.as_ref();
-    let io = |source| DataError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
+    let io = |source| DataError::Io { path: path.to_path_buf(), source };
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    let name = path.file_name().ok_or_else(|| DataError::File {
-        path: path.to_path_buf(),
-        reason: "not a file path".into(),
-    })?;
-    let tmp = dir.join(format!(
-        ".{}.{}.tmp",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
+    let name = path
+        .file_name()
+        .ok_or_else(|| DataError::File { path: path.to_path_buf(), reason: "not a file path".into() })?;
+    let tmp = dir.join(format!(".{}.{}.tmp", name.to_string_lossy(), std::process::id()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;
@@ -498,11 +401,27 @@ mod tests {
         let cases = [
             (format!("{ok}\n{{\"id\":\"b\""), "cases.jsonl:2: not valid JSON"),
             (r#"{"id":"a","elapsed_s":1,"user_text":"u"}"#.to_string(), "cases.jsonl:1: field `robot_text`: missing"),
-            (r#"{"id":"a","robot_text":"x","elapsed_s":-1,"user_text":"u"}"#.to_string(), "field `elapsed_s`: must be a finite number >= 0"),
-            (r#"{"id":"a","robot_text":"x","elapsed_s":"1","user_text":"u"}"#.to_string(), "field `elapsed_s`: expected a number"),
-            (r#"{"id":"a","robot_text":"x","elapsed_s":1,"user_text":"u","label":"agree"}"#.to_string(), "field `label`: unknown intent"),
-            (r#"{"id":"a","robot_text":"x","elapsed_s":1,"user_text":"u","said_words":5}"#.to_string(), "field `said_words`: 5 is more than"),
-            (r#"{"id":"a","robot_text":"x","elapsed_s":1,"user_text":"u","soft_label":{"disruptive":0.5}}"#.to_string(), "field `soft_label`: probabilities sum"),
+            (
+                r#"{"id":"a","robot_text":"x","elapsed_s":-1,"user_text":"u"}"#.to_string(),
+                "field `elapsed_s`: must be a finite number >= 0",
+            ),
+            (
+                r#"{"id":"a","robot_text":"x","elapsed_s":"1","user_text":"u"}"#.to_string(),
+                "field `elapsed_s`: expected a number",
+            ),
+            (
+                r#"{"id":"a","robot_text":"x","elapsed_s":1,"user_text":"u","label":"agree"}"#.to_string(),
+                "field `label`: unknown intent",
+            ),
+            (
+                r#"{"id":"a","robot_text":"x","elapsed_s":1,"user_text":"u","said_words":5}"#.to_string(),
+                "field `said_words`: 5 is more than",
+            ),
+            (
+                r#"{"id":"a","robot_text":"x","elapsed_s":1,"user_text":"u","soft_label":{"disruptive":0.5}}"#
+                    .to_string(),
+                "field `soft_label`: probabilities sum",
+            ),
             (format!("{ok}\n{ok}"), "cases.jsonl:2: field `id`: duplicate"),
             ("[1,2]".to_string(), "cases.jsonl:1: expected a JSON object"),
         ];
@@ -518,9 +437,7 @@ mod tests {
     fn non_utf8_is_an_error_with_line() {
         let mut bytes = br#"{"id":"a","robot_text":"x y","elapsed_s":1,"user_text":"u"}"#.to_vec();
         bytes.extend_from_slice(b"\n{\"id\":\"\xff\"}");
-        let err = parse_cases(&bytes, Path::new("f.jsonl"))
-            .unwrap_err()
-            .to_string();
+        let err = parse_cases(&bytes, Path::new("f.jsonl")).unwrap_err().to_string();
         assert!(err.starts_with("f.jsonl:2: not valid UTF-8"), "{err}");
     }
 
@@ -531,23 +448,9 @@ mod tests {
         let p = dir.join("out.jsonl");
         let c = Case::new("x", "hello world", 0.2, "hm");
         write_cases(&p, std::slice::from_ref(&c)).unwrap();
-        write_cases(
-            &p,
-            &[
-                c.clone(),
-                Case {
-                    id: "y".into(),
-                    ..c
-                },
-            ],
-        )
-        .unwrap();
+        write_cases(&p, &[c.clone(), Case { id: "y".into(), ..c }]).unwrap();
         assert_eq!(read_cases(&p).unwrap().len(), 2);
-        assert_eq!(
-            std::fs::read_dir(&dir).unwrap().count(),
-            1,
-            "no temporary file left"
-        );
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1, "no temporary file left");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

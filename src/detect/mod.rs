@@ -61,13 +61,8 @@ pub struct Detector {
 
 impl Detector {
     pub fn new(config: DetectConfig) -> Detector {
-        let spotter = WakewordSpotter::new(
-            config
-                .robot_names
-                .iter()
-                .chain(&config.stop_words)
-                .chain(&config.asr_spellings),
-        );
+        let spotter =
+            WakewordSpotter::new(config.robot_names.iter().chain(&config.stop_words).chain(&config.asr_spellings));
         Detector { config, spotter }
     }
 
@@ -121,12 +116,7 @@ mod tests {
     #[test]
     fn rule_order_and_boundaries() {
         let d = Detector::default();
-        assert_eq!(
-            d.detect("Luna, stop", 0.2, 0.5),
-            Detection::Wakeword {
-                word: "luna".into()
-            }
-        );
+        assert_eq!(d.detect("Luna, stop", 0.2, 0.5), Detection::Wakeword { word: "luna".into() });
         assert_eq!(d.detect("what about water", 3.0, 1.99), Detection::FinishUp);
         assert_eq!(d.detect("what about water", 3.0, 2.0), Detection::Classify);
         assert_eq!(d.detect("what about water", 0.99, 5.0), Detection::TooEarly);
@@ -136,10 +126,7 @@ mod tests {
 
     #[test]
     fn min_elapsed_zero_disables() {
-        let d = Detector::new(DetectConfig {
-            min_elapsed_s: 0.0,
-            ..DetectConfig::default()
-        });
+        let d = Detector::new(DetectConfig { min_elapsed_s: 0.0, ..DetectConfig::default() });
         assert_eq!(d.detect("what", 0.0, 5.0), Detection::Classify);
     }
 
@@ -151,10 +138,7 @@ mod tests {
             ..DetectConfig::default()
         });
         assert_eq!(d.detect("hey", 3.0, 2.5), Detection::FinishUp);
-        assert!(matches!(
-            d.detect("pepper wait", 3.0, 9.0),
-            Detection::Wakeword { .. }
-        ));
+        assert!(matches!(d.detect("pepper wait", 3.0, 9.0), Detection::Wakeword { .. }));
         assert_eq!(d.detect("luna wait", 3.0, 9.0), Detection::Classify);
     }
 }

@@ -105,8 +105,7 @@ impl Vad {
 
     fn percentile(&mut self, q: f32) -> f32 {
         self.sorted.clear();
-        self.sorted
-            .extend_from_slice(&self.background[..self.bg_len]);
+        self.sorted.extend_from_slice(&self.background[..self.bg_len]);
         let k = (((self.bg_len - 1) as f32) * q).round() as usize;
         let (_, v, _) = self.sorted.select_nth_unstable_by(k, f32::total_cmp);
         *v
@@ -119,9 +118,7 @@ impl Vad {
         }
         let floor = self.percentile(0.1);
         let loud = self.percentile(0.9);
-        self.threshold = (floor + self.cfg.margin_db)
-            .max(loud + self.cfg.leak_margin_db)
-            .max(self.cfg.min_db);
+        self.threshold = (floor + self.cfg.margin_db).max(loud + self.cfg.leak_margin_db).max(self.cfg.min_db);
     }
 
     fn learn(&mut self, energy: f32) {
@@ -159,10 +156,7 @@ impl Vad {
                 if self.quiet_run >= self.cfg.hangover {
                     self.in_speech = false;
                     let first_quiet = i + 1 - self.quiet_run;
-                    event = Some(VadEvent::SpeechEnd {
-                        frame: first_quiet,
-                        t_s: frame_start_s(first_quiet),
-                    });
+                    event = Some(VadEvent::SpeechEnd { frame: first_quiet, t_s: frame_start_s(first_quiet) });
                     self.quiet_run = 0;
                 }
             }
@@ -178,10 +172,7 @@ impl Vad {
                 let start = (i + 1 - w..=i).find(|j| self.recent[j % w]).unwrap_or(i);
                 self.in_speech = true;
                 self.quiet_run = 0;
-                event = Some(VadEvent::SpeechStart {
-                    frame: start,
-                    t_s: self.onset_time(start),
-                });
+                event = Some(VadEvent::SpeechStart { frame: start, t_s: self.onset_time(start) });
             }
         }
         (likely || self.in_speech, event)
@@ -209,9 +200,7 @@ mod tests {
         let mut s = seed;
         (0..n)
             .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
                 ((s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * amp
             })
             .collect()
@@ -221,11 +210,7 @@ mod tests {
         (0..n)
             .map(|i| {
                 (1..6)
-                    .map(|h| {
-                        amp / h as f32
-                            * (2.0 * std::f32::consts::PI * f0 * h as f32 * i as f32 / 16_000.0)
-                                .sin()
-                    })
+                    .map(|h| amp / h as f32 * (2.0 * std::f32::consts::PI * f0 * h as f32 * i as f32 / 16_000.0).sin())
                     .sum()
             })
             .collect()
@@ -245,9 +230,7 @@ mod tests {
             x[16_000 + i] += s;
         }
         let ev = segments(&frames(&x), &VadConfig::default());
-        let VadEvent::SpeechStart { t_s, .. } = ev[0] else {
-            panic!("{ev:?}")
-        };
+        let VadEvent::SpeechStart { t_s, .. } = ev[0] else { panic!("{ev:?}") };
         assert!((t_s - 1.0).abs() < 0.03, "onset {t_s}");
         assert!(matches!(ev[1], VadEvent::SpeechEnd { t_s, .. } if (t_s - 2.0).abs() < 0.05));
         assert_eq!(ev.len(), 2);

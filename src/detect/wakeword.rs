@@ -16,11 +16,8 @@ impl WakewordSpotter {
         I: IntoIterator<Item = S>,
         S: AsRef<str>,
     {
-        let mut phrases: Vec<Vec<String>> = words
-            .into_iter()
-            .map(|w| normalize_words(w.as_ref()))
-            .filter(|p| !p.is_empty())
-            .collect();
+        let mut phrases: Vec<Vec<String>> =
+            words.into_iter().map(|w| normalize_words(w.as_ref())).filter(|p| !p.is_empty()).collect();
         phrases.sort();
         phrases.dedup();
         WakewordSpotter { phrases }
@@ -35,9 +32,7 @@ impl WakewordSpotter {
             .collect();
         for start in 0..words.len() {
             for phrase in &self.phrases {
-                if words.len() - start >= phrase.len()
-                    && words[start..start + phrase.len()] == phrase[..]
-                {
+                if words.len() - start >= phrase.len() && words[start..start + phrase.len()] == phrase[..] {
                     return Some(phrase.join(" "));
                 }
             }

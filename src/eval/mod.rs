@@ -2,6 +2,8 @@
 //! successful handling of the chosen strategies against the paper's baselines, stop detection,
 //! and per-case latency (DESIGN §4).
 
+pub mod vad;
+
 use crate::classify::{ClassifyError, Intent};
 use crate::data::Case;
 use crate::pipeline::{Decider, Decision, Query};
@@ -99,17 +101,8 @@ impl Tally {
         let predicted: usize = (0..4).map(|r| self.confusion[r][i]).sum();
         let precision = ratio(tp, predicted);
         let recall = ratio(tp, support);
-        let f1 = if precision + recall > 0.0 {
-            2.0 * precision * recall / (precision + recall)
-        } else {
-            0.0
-        };
-        ClassScores {
-            precision,
-            recall,
-            f1,
-            support,
-        }
+        let f1 = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
+        ClassScores { precision, recall, f1, support }
     }
 
     /// Mean F1 over the classes that occur (as truth or prediction).
@@ -139,10 +132,7 @@ impl Tally {
                 }
             }
         }
-        PrecisionRecall {
-            precision: ratio(tp, tp + fp),
-            recall: ratio(tp, tp + fne),
-        }
+        PrecisionRecall { precision: ratio(tp, tp + fp), recall: ratio(tp, tp + fne) }
     }
 }
 
@@ -181,8 +171,7 @@ impl Handling {
         self.n += 1;
         self.model += acceptable(truth, decision.strategy) as usize;
         self.ignore += acceptable(truth, Baseline::Ignore.strategy(in_finish_up)) as usize;
-        self.always_yield +=
-            acceptable(truth, Baseline::AlwaysYield.strategy(in_finish_up)) as usize;
+        self.always_yield += acceptable(truth, Baseline::AlwaysYield.strategy(in_finish_up)) as usize;
     }
 
     pub fn fractions(&self) -> BTreeMap<&'static str, f64> {
@@ -205,28 +194,17 @@ pub fn evaluate(decider: &Decider, cases: &[Case]) -> Result<Report, EvalError> 
     let mut settings: BTreeMap<String, Tally> = BTreeMap::new();
     let finish_up_s = decider.detector.config().finish_up_s;
     for case in cases {
-        let truth = case.label.ok_or_else(|| EvalError::Unlabelled {
-            id: case.id.clone(),
-        })?;
+        let truth = case.label.ok_or_else(|| EvalError::Unlabelled { id: case.id.clone() })?;
         let q = Query::from_case(case);
         let started = Instant::now();
-        let decision = decider
-            .decide_with_intent(&q)
-            .map_err(|source| EvalError::Classify {
-                id: case.id.clone(),
-                source,
-            })?;
+        let decision =
+            decider.decide_with_intent(&q).map_err(|source| EvalError::Classify { id: case.id.clone(), source })?;
         latencies.push(started.elapsed().as_secs_f64() * 1e3);
-        let predicted = decision
-            .intent()
-            .expect("decide_with_intent always gives an intent");
+        let predicted = decision.intent().expect("decide_with_intent always gives an intent");
         tally.add(truth, predicted);
         handling.add(truth, &decision, finish_up_s);
         if let Some(setting) = case.extra.get("setting").and_then(|v| v.as_str()) {
-            settings
-                .entry(setting.to_string())
-                .or_default()
-                .add(truth, predicted);
+            settings.entry(setting.to_string()).or_default().add(truth, predicted);
         }
     }
     Ok(Report {
@@ -234,32 +212,17 @@ pub fn evaluate(decider: &Decider, cases: &[Case]) -> Result<Report, EvalError> 
         n: tally.n(),
         accuracy: tally.accuracy(),
         macro_f1: tally.macro_f1(),
-        per_class: Intent::ALL
-            .iter()
-            .map(|i| (i.as_str(), tally.class(i.index())))
-            .collect(),
+        per_class: Intent::ALL.iter().map(|i| (i.as_str(), tally.class(i.index()))).collect(),
         confusion: Confusion {
             labels: Intent::ALL.iter().map(|i| i.as_str()).collect(),
             matrix: tally.confusion.iter().map(|r| r.to_vec()).collect(),
         },
         policy_success: handling.fractions(),
         stop_detection: tally.stop_detection(),
-        latency_ms: Percentiles {
-            p50: percentile(&latencies, 50.0),
-            p99: percentile(&latencies, 99.0),
-        },
+        latency_ms: Percentiles { p50: percentile(&latencies, 50.0), p99: percentile(&latencies, 99.0) },
         per_setting: settings
             .into_iter()
-            .map(|(k, t)| {
-                (
-                    k,
-                    SettingScores {
-                        n: t.n(),
-                        accuracy: t.accuracy(),
-                        macro_f1: t.macro_f1(),
-                    },
-                )
-            })
+            .map(|(k, t)| (k, SettingScores { n: t.n(), accuracy: t.accuracy(), macro_f1: t.macro_f1() }))
             .collect(),
     })
 }

@@ -77,9 +77,7 @@ pub fn mel_to_hz(m: f64) -> f64 {
 impl MelBank {
     pub fn new() -> MelBank {
         let top = hz_to_mel(SAMPLE_RATE / 2.0);
-        let points: Vec<f64> = (0..N_MELS + 2)
-            .map(|i| mel_to_hz(top * i as f64 / (N_MELS + 1) as f64))
-            .collect();
+        let points: Vec<f64> = (0..N_MELS + 2).map(|i| mel_to_hz(top * i as f64 / (N_MELS + 1) as f64)).collect();
         let bin_hz = SAMPLE_RATE / N_FFT as f64;
         let filters = (0..N_MELS)
             .map(|k| {
@@ -99,14 +97,7 @@ impl MelBank {
                     .collect();
                 let first = weights.first().map_or(0, |(j, _)| *j);
                 let last = weights.last().map_or(0, |(j, _)| *j);
-                let mut row = vec![
-                    0.0;
-                    if weights.is_empty() {
-                        0
-                    } else {
-                        last - first + 1
-                    }
-                ];
+                let mut row = vec![0.0; if weights.is_empty() { 0 } else { last - first + 1 }];
                 for (j, w) in weights {
                     row[j - first] = w;
                 }
@@ -147,18 +138,11 @@ impl FrameExtractor {
         let mut planner = RealFftPlanner::<f64>::new();
         let fft = planner.plan_fft_forward(N_FFT);
         let ifft = planner.plan_fft_inverse(N_FFT);
-        let window: Vec<f64> = (0..WIN)
-            .map(|n| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * n as f64 / WIN as f64).cos())
-            .collect();
+        let window: Vec<f64> =
+            (0..WIN).map(|n| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * n as f64 / WIN as f64).cos()).collect();
         let w0: f64 = window.iter().map(|w| w * w).sum();
-        let window_acf = (0..WIN)
-            .map(|tau| {
-                (0..WIN - tau)
-                    .map(|n| window[n] * window[n + tau])
-                    .sum::<f64>()
-                    / w0
-            })
-            .collect();
+        let window_acf =
+            (0..WIN).map(|tau| (0..WIN - tau).map(|n| window[n] * window[n + tau]).sum::<f64>() / w0).collect();
         let scratch_fwd = fft.make_scratch_vec();
         let scratch_inv = ifft.make_scratch_vec();
         FrameExtractor {
@@ -211,17 +195,10 @@ impl FrameExtractor {
         }
         self.frame_in[WIN..].fill(0.0);
         let rms = (sq / WIN as f64).sqrt();
-        let energy_db = if rms > 0.0 {
-            (20.0 * (rms * std::f64::consts::SQRT_2).log10()).max(-120.0)
-        } else {
-            -120.0
-        } as f32;
+        let energy_db =
+            if rms > 0.0 { (20.0 * (rms * std::f64::consts::SQRT_2).log10()).max(-120.0) } else { -120.0 } as f32;
         self.fft
-            .process_with_scratch(
-                &mut self.frame_in,
-                &mut self.spectrum,
-                &mut self.scratch_fwd,
-            )
+            .process_with_scratch(&mut self.frame_in, &mut self.spectrum, &mut self.scratch_fwd)
             .expect("fixed sizes");
         let mut log_mel = [0f32; N_MELS];
         for (k, (first, row)) in self.mel.filters.iter().enumerate() {
@@ -238,30 +215,15 @@ impl FrameExtractor {
         self.acf_spec[0] = Complex::new(0.0, 0.0);
         let last = self.acf_spec.len() - 1;
         self.acf_spec[last].im = 0.0;
-        self.ifft
-            .process_with_scratch(&mut self.acf_spec, &mut self.acf, &mut self.scratch_inv)
-            .expect("fixed sizes");
+        self.ifft.process_with_scratch(&mut self.acf_spec, &mut self.acf, &mut self.scratch_inv).expect("fixed sizes");
         let (pitch_hz, voicing) = self.pitch(energy_db);
         let flux = match &self.prev_log_mel {
             None => 0.0,
-            Some(prev) => {
-                log_mel
-                    .iter()
-                    .zip(prev)
-                    .map(|(a, b)| (a - b).max(0.0))
-                    .sum::<f32>()
-                    / N_MELS as f32
-            }
+            Some(prev) => log_mel.iter().zip(prev).map(|(a, b)| (a - b).max(0.0)).sum::<f32>() / N_MELS as f32,
         };
         self.prev_log_mel = Some(log_mel);
         self.frames_out += 1;
-        Frame {
-            log_mel,
-            energy_db,
-            pitch_hz,
-            voicing,
-            flux,
-        }
+        Frame { log_mel, energy_db, pitch_hz, voicing, flux }
     }
 
     fn pitch(&self, energy_db: f32) -> (f32, f32) {
@@ -278,11 +240,7 @@ impl FrameExtractor {
             let (a, b, c) = (r(tau - 1), r(tau), r(tau + 1));
             if b > a && b >= c {
                 let denom = a - 2.0 * b + c;
-                let shift = if denom.abs() > 1e-12 {
-                    (0.5 * (a - c) / denom).clamp(-0.5, 0.5)
-                } else {
-                    0.0
-                };
+                let shift = if denom.abs() > 1e-12 { (0.5 * (a - c) / denom).clamp(-0.5, 0.5) } else { 0.0 };
                 let height = b - 0.25 * (a - c) * shift;
                 let lag = tau as f64 + shift;
                 let score = height - OCTAVE_COST * (PITCH_MIN_HZ * lag / SAMPLE_RATE).log2();
@@ -322,9 +280,7 @@ mod tests {
 
     fn tone(freq: f64, secs: f64, amp: f64) -> Vec<f32> {
         (0..(SAMPLE_RATE * secs) as usize)
-            .map(|i| {
-                (amp * (2.0 * std::f64::consts::PI * freq * i as f64 / SAMPLE_RATE).sin()) as f32
-            })
+            .map(|i| (amp * (2.0 * std::f64::consts::PI * freq * i as f64 / SAMPLE_RATE).sin()) as f32)
             .collect()
     }
 
@@ -333,9 +289,7 @@ mod tests {
         let mut s = seed;
         (0..n)
             .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
                 ((s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * amp
             })
             .collect()
@@ -356,11 +310,7 @@ mod tests {
             let mid = &fr[5..fr.len() - 5];
             assert!(mid.iter().all(|f| f.voiced()), "{f0} Hz voiced");
             for f in mid {
-                assert!(
-                    (f.pitch_hz as f64 - f0).abs() / f0 < 0.02,
-                    "{f0}: {}",
-                    f.pitch_hz
-                );
+                assert!((f.pitch_hz as f64 - f0).abs() / f0 < 0.02, "{f0}: {}", f.pitch_hz);
             }
         }
     }
@@ -368,9 +318,9 @@ mod tests {
     #[test]
     fn silence_and_noise() {
         let fr = frames(&vec![0.0; 8000]);
-        assert!(fr.iter().all(|f| f.energy_db == -120.0
-            && !f.voiced()
-            && f.log_mel.iter().all(|&m| m == (1e-10f64).ln() as f32)));
+        assert!(fr
+            .iter()
+            .all(|f| f.energy_db == -120.0 && !f.voiced() && f.log_mel.iter().all(|&m| m == (1e-10f64).ln() as f32)));
         let fr = frames(&noise(16_000, 0.3, 1));
         let voiced = fr.iter().filter(|f| f.voiced()).count();
         assert_eq!(voiced, 0, "white noise has no pitch");
@@ -379,22 +329,14 @@ mod tests {
     #[test]
     fn energy_of_full_scale_sine_is_zero_dbfs() {
         let fr = frames(&tone(1000.0, 0.2, 1.0));
-        assert!(
-            fr.iter().all(|f| f.energy_db.abs() < 0.05),
-            "{}",
-            fr[3].energy_db
-        );
+        assert!(fr.iter().all(|f| f.energy_db.abs() < 0.05), "{}", fr[3].energy_db);
         let fr = frames(&tone(1000.0, 0.2, 0.1));
         assert!(fr.iter().all(|f| (f.energy_db + 20.0).abs() < 0.05));
     }
 
     #[test]
     fn streaming_equals_offline_for_any_chunking() {
-        let x: Vec<f32> = tone(200.0, 1.0, 0.2)
-            .iter()
-            .zip(noise(16_000, 0.05, 9))
-            .map(|(a, b)| a + b)
-            .collect();
+        let x: Vec<f32> = tone(200.0, 1.0, 0.2).iter().zip(noise(16_000, 0.05, 9)).map(|(a, b)| a + b).collect();
         let whole = frames(&x);
         for step in [1usize, 7, 160, 399, 400, 401, 5000] {
             let mut fx = FrameExtractor::new();
@@ -410,10 +352,7 @@ mod tests {
     fn mel_bank_covers_the_spectrum() {
         let bank = MelBank::new();
         assert_eq!(bank.filters.len(), N_MELS);
-        assert!(
-            bank.filters.iter().all(|(_, row)| !row.is_empty()),
-            "every filter has a bin at n_fft 1024"
-        );
+        assert!(bank.filters.iter().all(|(_, row)| !row.is_empty()), "every filter has a bin at n_fft 1024");
         let (first, _) = &bank.filters[0];
         assert!(*first <= 2);
     }

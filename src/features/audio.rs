@@ -25,10 +25,7 @@ pub enum AudioError {
     #[error("{path}: {reason}")]
     Invalid { path: PathBuf, reason: String },
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("resampler: {0}")]
     Resample(String),
 }
@@ -54,9 +51,7 @@ impl Audio {
 
 fn check_rate(rate: u32) -> Result<(), String> {
     if !(MIN_RATE..=MAX_RATE).contains(&rate) {
-        return Err(format!(
-            "sample rate {rate} Hz is outside {MIN_RATE}..{MAX_RATE} Hz"
-        ));
+        return Err(format!("sample rate {rate} Hz is outside {MIN_RATE}..{MAX_RATE} Hz"));
     }
     Ok(())
 }
@@ -64,14 +59,8 @@ fn check_rate(rate: u32) -> Result<(), String> {
 /// Reads a WAV file to mono.
 pub fn read_wav(path: impl AsRef<Path>) -> Result<Audio, AudioError> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|source| AudioError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    decode_wav(&bytes).map_err(|reason| AudioError::Invalid {
-        path: path.to_path_buf(),
-        reason,
-    })
+    let bytes = std::fs::read(path).map_err(|source| AudioError::Io { path: path.to_path_buf(), source })?;
+    decode_wav(&bytes).map_err(|reason| AudioError::Invalid { path: path.to_path_buf(), reason })
 }
 
 /// Decodes WAV bytes to mono; the error is a reason without the file name.
@@ -79,15 +68,12 @@ pub fn decode_wav(bytes: &[u8]) -> Result<Audio, String> {
     if bytes.is_empty() {
         return Err("empty file".into());
     }
-    let reader = hound::WavReader::new(std::io::Cursor::new(bytes))
-        .map_err(|e| format!("not a readable WAV file: {e}"))?;
+    let reader =
+        hound::WavReader::new(std::io::Cursor::new(bytes)).map_err(|e| format!("not a readable WAV file: {e}"))?;
     let spec = reader.spec();
     check_rate(spec.sample_rate)?;
     if spec.channels == 0 || spec.channels > MAX_CHANNELS {
-        return Err(format!(
-            "{} channels (1..{MAX_CHANNELS} accepted)",
-            spec.channels
-        ));
+        return Err(format!("{} channels (1..{MAX_CHANNELS} accepted)", spec.channels));
     }
     let declared_frames = reader.duration() as u64;
     let max_frames = (MAX_SECONDS * spec.sample_rate as f64) as u64;
@@ -148,46 +134,25 @@ pub fn decode_wav(bytes: &[u8]) -> Result<Audio, String> {
     if (mono.len() as u64) < declared_frames {
         truncated = true;
     }
-    Ok(Audio {
-        samples: mono,
-        rate: spec.sample_rate,
-        channels: spec.channels,
-        non_finite,
-        truncated,
-    })
+    Ok(Audio { samples: mono, rate: spec.sample_rate, channels: spec.channels, non_finite, truncated })
 }
 
 /// Writes mono or interleaved multi-channel f32 samples as a 16-bit PCM WAV, atomically.
-pub fn write_wav_i16(
-    path: impl AsRef<Path>,
-    interleaved: &[f32],
-    channels: u16,
-    rate: u32,
-) -> Result<(), AudioError> {
+pub fn write_wav_i16(path: impl AsRef<Path>, interleaved: &[f32], channels: u16, rate: u32) -> Result<(), AudioError> {
     let path = path.as_ref();
     let mut buf = std::io::Cursor::new(Vec::with_capacity(interleaved.len() * 2 + 44));
-    let spec = hound::WavSpec {
-        channels,
-        sample_rate: rate,
-        bits_per_sample: 16,
-        sample_format: hound::SampleFormat::Int,
-    };
-    let invalid = |e: hound::Error| AudioError::Invalid {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    };
+    let spec =
+        hound::WavSpec { channels, sample_rate: rate, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+    let invalid = |e: hound::Error| AudioError::Invalid { path: path.to_path_buf(), reason: e.to_string() };
     {
         let mut w = hound::WavWriter::new(&mut buf, spec).map_err(invalid)?;
         for &x in interleaved {
-            w.write_sample((x.clamp(-1.0, 1.0) * 32767.0).round() as i16)
-                .map_err(invalid)?;
+            w.write_sample((x.clamp(-1.0, 1.0) * 32767.0).round() as i16).map_err(invalid)?;
         }
         w.finalize().map_err(invalid)?;
     }
-    crate::data::atomic_write(path, buf.get_ref()).map_err(|e| AudioError::Invalid {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })
+    crate::data::atomic_write(path, buf.get_ref())
+        .map_err(|e| AudioError::Invalid { path: path.to_path_buf(), reason: e.to_string() })
 }
 
 /// Largest `rate / gcd(rate, 16000)` for which the synchronous FFT resampler is used; rates
@@ -202,9 +167,9 @@ fn gcd(a: u32, b: u32) -> u32 {
     }
 }
 
-/// A streaming resampler from any accepted rate to 16 kHz with its start-up delay removed:
-/// push input in chunks of any size, collect output; [`Resampler16k::finish`] flushes the tail.
-/// The output does not depend on how the input was split into chunks.
+/// A streaming resampler between any two accepted rates (16 kHz for features) with its start-up
+/// delay removed: push input in chunks of any size, collect output; [`Resampler16k::finish`]
+/// flushes the tail. The output does not depend on how the input was split into chunks.
 pub struct Resampler16k {
     inner: Option<Box<dyn Resampler<f32>>>,
     chunk_in: usize,
@@ -218,9 +183,16 @@ pub struct Resampler16k {
 }
 
 impl Resampler16k {
+    /// From `rate` to 16 kHz.
     pub fn new(rate: u32) -> Result<Resampler16k, AudioError> {
+        Resampler16k::between(rate, TARGET_RATE)
+    }
+
+    /// From `rate` to `target`.
+    pub fn between(rate: u32, target: u32) -> Result<Resampler16k, AudioError> {
         check_rate(rate).map_err(AudioError::Resample)?;
-        if rate == TARGET_RATE {
+        check_rate(target).map_err(AudioError::Resample)?;
+        if rate == target {
             return Ok(Resampler16k {
                 inner: None,
                 chunk_in: 0,
@@ -233,17 +205,11 @@ impl Resampler16k {
                 produced: 0,
             });
         }
-        let g = gcd(rate, TARGET_RATE);
-        let inner: Box<dyn Resampler<f32>> = if rate / g <= MAX_FFT_RATIO_TERM {
+        let g = gcd(rate, target);
+        let inner: Box<dyn Resampler<f32>> = if rate / g <= MAX_FFT_RATIO_TERM && target / g <= MAX_FFT_RATIO_TERM {
             Box::new(
-                Fft::<f32>::new(
-                    rate as usize,
-                    TARGET_RATE as usize,
-                    1024,
-                    1,
-                    FixedSync::Input,
-                )
-                .map_err(|e| AudioError::Resample(e.to_string()))?,
+                Fft::<f32>::new(rate as usize, target as usize, 1024, 1, FixedSync::Input)
+                    .map_err(|e| AudioError::Resample(e.to_string()))?,
             )
         } else {
             let params = rubato::SincInterpolationParameters {
@@ -255,7 +221,7 @@ impl Resampler16k {
             };
             Box::new(
                 rubato::Async::<f32>::new_sinc(
-                    TARGET_RATE as f64 / rate as f64,
+                    target as f64 / rate as f64,
                     1.0,
                     &params,
                     1024,
@@ -275,7 +241,7 @@ impl Resampler16k {
             in_buf: vec![vec![0.0; chunk_in]],
             out_buf: vec![vec![0.0; out_max]],
             to_trim,
-            ratio: TARGET_RATE as f64 / rate as f64,
+            ratio: target as f64 / rate as f64,
             consumed: 0,
             produced: 0,
         })
@@ -321,17 +287,13 @@ impl Resampler16k {
         out: &mut Vec<f32>,
         produced: &mut u64,
     ) -> Result<(), AudioError> {
-        let input = SequentialSliceOfVecs::new(in_buf, 1, in_buf[0].len())
-            .map_err(|e| AudioError::Resample(e.to_string()))?;
+        let input =
+            SequentialSliceOfVecs::new(in_buf, 1, in_buf[0].len()).map_err(|e| AudioError::Resample(e.to_string()))?;
         let frames_out = out_buf[0].len();
-        let mut output = SequentialSliceOfVecs::new_mut(out_buf, 1, frames_out)
-            .map_err(|e| AudioError::Resample(e.to_string()))?;
-        let indexing = rubato::Indexing {
-            input_offset: 0,
-            output_offset: 0,
-            partial_len: partial,
-            active_channels_mask: None,
-        };
+        let mut output =
+            SequentialSliceOfVecs::new_mut(out_buf, 1, frames_out).map_err(|e| AudioError::Resample(e.to_string()))?;
+        let indexing =
+            rubato::Indexing { input_offset: 0, output_offset: 0, partial_len: partial, active_channels_mask: None };
         let (_, n) = inner
             .process_into_buffer(&input, &mut output, Some(&indexing))
             .map_err(|e| AudioError::Resample(e.to_string()))?;
@@ -378,10 +340,13 @@ impl Resampler16k {
 
 /// Resamples a whole clip to 16 kHz.
 pub fn resample_to_16k(samples: &[f32], rate: u32) -> Result<Vec<f32>, AudioError> {
-    let mut r = Resampler16k::new(rate)?;
-    let mut out = Vec::with_capacity(
-        (samples.len() as f64 * TARGET_RATE as f64 / rate as f64) as usize + 1024,
-    );
+    resample(samples, rate, TARGET_RATE)
+}
+
+/// Resamples a whole clip from `rate` to `target`.
+pub fn resample(samples: &[f32], rate: u32, target: u32) -> Result<Vec<f32>, AudioError> {
+    let mut r = Resampler16k::between(rate, target)?;
+    let mut out = Vec::with_capacity((samples.len() as f64 * target as f64 / rate as f64) as usize + 1024);
     r.push(samples, &mut out)?;
     r.finish(&mut out)?;
     Ok(out)
@@ -403,11 +368,7 @@ mod tests {
             channels,
             sample_rate: rate,
             bits_per_sample: bits,
-            sample_format: if float {
-                hound::SampleFormat::Float
-            } else {
-                hound::SampleFormat::Int
-            },
+            sample_format: if float { hound::SampleFormat::Float } else { hound::SampleFormat::Int },
         };
         let mut w = hound::WavWriter::new(&mut buf, spec).unwrap();
         for &x in samples {
@@ -425,22 +386,11 @@ mod tests {
     #[test]
     fn decodes_every_format_and_downmixes() {
         let x = tone(440.0, 8000, 0.1, 0.5);
-        for (bits, float) in [
-            (8, false),
-            (16, false),
-            (24, false),
-            (32, false),
-            (32, true),
-        ] {
+        for (bits, float) in [(8, false), (16, false), (24, false), (32, false), (32, true)] {
             let a = decode_wav(&wav_bytes(&x, 1, 8000, bits, float)).unwrap();
             assert_eq!(a.samples.len(), x.len());
             let tol = if bits == 8 { 0.01 } else { 1e-4 };
-            let err = a
-                .samples
-                .iter()
-                .zip(&x)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f32::max);
+            let err = a.samples.iter().zip(&x).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             assert!(err < tol, "{bits} bit: {err}");
         }
         // stereo: left = x, right = -x -> silence
@@ -470,26 +420,10 @@ mod tests {
         let cut = decode_wav(&full[..full.len() - 101]).unwrap();
         assert!(cut.truncated && cut.samples.len() < 800);
         // NaN and inf samples
-        let nan = decode_wav(&wav_bytes(
-            &[0.5, f32::NAN, f32::INFINITY, -0.5],
-            1,
-            8000,
-            32,
-            true,
-        ))
-        .unwrap();
-        assert_eq!(
-            (nan.non_finite, nan.samples.clone()),
-            (2, vec![0.5, 0.0, 0.0, -0.5])
-        );
+        let nan = decode_wav(&wav_bytes(&[0.5, f32::NAN, f32::INFINITY, -0.5], 1, 8000, 32, true)).unwrap();
+        assert_eq!((nan.non_finite, nan.samples.clone()), (2, vec![0.5, 0.0, 0.0, -0.5]));
         // one sample
-        assert_eq!(
-            decode_wav(&wav_bytes(&[0.25], 1, 16000, 16, false))
-                .unwrap()
-                .samples
-                .len(),
-            1
-        );
+        assert_eq!(decode_wav(&wav_bytes(&[0.25], 1, 16000, 16, false)).unwrap().samples.len(), 1);
     }
 
     #[test]
@@ -536,10 +470,7 @@ mod tests {
     fn odd_rates_use_the_sinc_resampler() {
         let x = tone(300.0, 44_101, 0.3, 0.5);
         let y = resample_to_16k(&x, 44_101).unwrap();
-        assert_eq!(
-            y.len(),
-            (x.len() as f64 * 16_000.0 / 44_101.0).round() as usize
-        );
+        assert_eq!(y.len(), (x.len() as f64 * 16_000.0 / 44_101.0).round() as usize);
         assert!(Resampler16k::new(0).is_err());
         assert!(Resampler16k::new(10_000_000).is_err());
     }

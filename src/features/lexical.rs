@@ -23,11 +23,7 @@ pub enum LexicalError {
     #[error("{repo}: {file} is not in the hub cache and HF_HUB_OFFLINE is set")]
     NotCached { repo: String, file: String },
     #[error("{repo}: could not fetch {file} from the hub: {reason}")]
-    Hub {
-        repo: String,
-        file: String,
-        reason: String,
-    },
+    Hub { repo: String, file: String, reason: String },
     #[error("tokenizer has no {0} token")]
     NoSpecial(String),
     #[error("tokenizing failed: {0}")]
@@ -41,19 +37,14 @@ pub fn resolve_file(model: &str, file: &str) -> Result<PathBuf, LexicalError> {
     let local = Path::new(model);
     if local.is_dir() {
         let p = local.join(file);
-        return if p.is_file() {
-            Ok(p)
-        } else {
-            Err(LexicalError::Missing { path: p })
-        };
+        return if p.is_file() { Ok(p) } else { Err(LexicalError::Missing { path: p }) };
     }
-    let looks_like_repo = model.split('@').next().is_some_and(|id| {
-        id.split('/').count() == 2 && !id.starts_with('.') && !id.starts_with('/')
-    });
+    let looks_like_repo = model
+        .split('@')
+        .next()
+        .is_some_and(|id| id.split('/').count() == 2 && !id.starts_with('.') && !id.starts_with('/'));
     if !looks_like_repo {
-        return Err(LexicalError::Missing {
-            path: local.join(file),
-        });
+        return Err(LexicalError::Missing { path: local.join(file) });
     }
     let (id, revision) = match model.split_once('@') {
         Some((id, rev)) => (id.to_string(), rev.to_string()),
@@ -63,22 +54,15 @@ pub fn resolve_file(model: &str, file: &str) -> Result<PathBuf, LexicalError> {
     if let Some(p) = hf_hub::Cache::from_env().repo(repo.clone()).get(file) {
         return Ok(p);
     }
-    let offline = std::env::var("HF_HUB_OFFLINE")
-        .is_ok_and(|v| !v.is_empty() && v != "0" && !v.eq_ignore_ascii_case("false"));
+    let offline =
+        std::env::var("HF_HUB_OFFLINE").is_ok_and(|v| !v.is_empty() && v != "0" && !v.eq_ignore_ascii_case("false"));
     if offline {
-        return Err(LexicalError::NotCached {
-            repo: model.to_string(),
-            file: file.to_string(),
-        });
+        return Err(LexicalError::NotCached { repo: model.to_string(), file: file.to_string() });
     }
     let api = hf_hub::api::sync::ApiBuilder::from_env()
         .with_progress(false)
         .build()
-        .map_err(|e| LexicalError::Hub {
-            repo: model.to_string(),
-            file: file.to_string(),
-            reason: e.to_string(),
-        })?;
+        .map_err(|e| LexicalError::Hub { repo: model.to_string(), file: file.to_string(), reason: e.to_string() })?;
     api.repo(repo).get(file).map_err(|e| LexicalError::Hub {
         repo: model.to_string(),
         file: file.to_string(),
@@ -96,20 +80,12 @@ pub fn load_tokenizer(model: &str) -> Result<Tokenizer, LexicalError> {
 /// Loads a `tokenizer.json` file with padding and truncation turned off.
 pub fn load_tokenizer_file(path: &Path) -> Result<Tokenizer, LexicalError> {
     if !path.is_file() {
-        return Err(LexicalError::Missing {
-            path: path.to_path_buf(),
-        });
+        return Err(LexicalError::Missing { path: path.to_path_buf() });
     }
-    let mut tok = Tokenizer::from_file(path).map_err(|e| LexicalError::Invalid {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })?;
+    let mut tok = Tokenizer::from_file(path)
+        .map_err(|e| LexicalError::Invalid { path: path.to_path_buf(), reason: e.to_string() })?;
     tok.with_padding(None);
-    tok.with_truncation(None)
-        .map_err(|e| LexicalError::Invalid {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
+    tok.with_truncation(None).map_err(|e| LexicalError::Invalid { path: path.to_path_buf(), reason: e.to_string() })?;
     Ok(tok)
 }
 
@@ -127,11 +103,7 @@ pub struct LexicalConfig {
 
 impl Default for LexicalConfig {
     fn default() -> Self {
-        LexicalConfig {
-            max_len: 64,
-            max_user: 24,
-            said_share: 0.6,
-        }
+        LexicalConfig { max_len: 64, max_user: 24, said_share: 0.6 }
     }
 }
 
@@ -154,27 +126,15 @@ pub struct LexicalEncoder {
 }
 
 fn special(tok: &Tokenizer, names: &[&str]) -> Result<u32, LexicalError> {
-    names
-        .iter()
-        .find_map(|n| tok.token_to_id(n))
-        .ok_or_else(|| LexicalError::NoSpecial(names[0].to_string()))
+    names.iter().find_map(|n| tok.token_to_id(n)).ok_or_else(|| LexicalError::NoSpecial(names[0].to_string()))
 }
 
 impl LexicalEncoder {
-    pub fn new(
-        tokenizer: Tokenizer,
-        config: LexicalConfig,
-    ) -> Result<LexicalEncoder, LexicalError> {
+    pub fn new(tokenizer: Tokenizer, config: LexicalConfig) -> Result<LexicalEncoder, LexicalError> {
         let cls = special(&tokenizer, &["[CLS]", "<s>"])?;
         let sep = special(&tokenizer, &["[SEP]", "</s>"])?;
         let pad = special(&tokenizer, &["[PAD]", "<pad>"])?;
-        Ok(LexicalEncoder {
-            tokenizer,
-            config,
-            cls,
-            sep,
-            pad,
-        })
+        Ok(LexicalEncoder { tokenizer, config, cls, sep, pad })
     }
 
     fn piece(&self, text: &str) -> Result<Vec<u32>, LexicalError> {
@@ -182,10 +142,7 @@ impl LexicalEncoder {
         if norm.is_empty() {
             return Ok(Vec::new());
         }
-        let enc = self
-            .tokenizer
-            .encode(norm, false)
-            .map_err(|e| LexicalError::Encode(e.to_string()))?;
+        let enc = self.tokenizer.encode(norm, false).map_err(|e| LexicalError::Encode(e.to_string()))?;
         Ok(enc.get_ids().to_vec())
     }
 
@@ -226,11 +183,7 @@ impl LexicalEncoder {
         push(unsaid_head, 2, &mut ids, &mut type_ids);
         push(&[self.sep], 2, &mut ids, &mut type_ids);
         debug_assert!(ids.len() <= c.max_len);
-        Ok(Encoded {
-            ids,
-            type_ids,
-            user_tokens,
-        })
+        Ok(Encoded { ids, type_ids, user_tokens })
     }
 }
 
@@ -241,35 +194,17 @@ mod tests {
     fn encoder(max_len: usize) -> LexicalEncoder {
         let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/minilm-l6-tokenizer");
         let tok = load_tokenizer(path.to_str().unwrap()).unwrap();
-        LexicalEncoder::new(
-            tok,
-            LexicalConfig {
-                max_len,
-                ..LexicalConfig::default()
-            },
-        )
-        .unwrap()
+        LexicalEncoder::new(tok, LexicalConfig { max_len, ..LexicalConfig::default() }).unwrap()
     }
 
     #[test]
     fn layout_and_normalisation() {
         let e = encoder(64);
-        let a = e
-            .encode("Twelve?", "It gives twelve square metres", "of shade.")
-            .unwrap();
-        let b = e
-            .encode("twelve", "it gives twelve square metres", "of shade")
-            .unwrap();
+        let a = e.encode("Twelve?", "It gives twelve square metres", "of shade.").unwrap();
+        let b = e.encode("twelve", "it gives twelve square metres", "of shade").unwrap();
         assert_eq!(a, b, "case and punctuation do not matter");
-        let words: Vec<String> = a
-            .ids
-            .iter()
-            .map(|i| e.tokenizer.id_to_token(*i).unwrap())
-            .collect();
-        assert_eq!(
-            words.join(" "),
-            "[CLS] twelve [SEP] it gives twelve square metres [SEP] of shade [SEP]"
-        );
+        let words: Vec<String> = a.ids.iter().map(|i| e.tokenizer.id_to_token(*i).unwrap()).collect();
+        assert_eq!(words.join(" "), "[CLS] twelve [SEP] it gives twelve square metres [SEP] of shade [SEP]");
         assert_eq!(a.type_ids, [0, 0, 0, 1, 1, 1, 1, 1, 1, 2, 2, 2]);
     }
 
@@ -280,13 +215,12 @@ mod tests {
         let unsaid = "eleven twelve thirteen fourteen fifteen";
         let x = e.encode("wait what", said, unsaid).unwrap();
         assert_eq!(x.ids.len(), 16);
-        let words: Vec<String> = x
-            .ids
-            .iter()
-            .map(|i| e.tokenizer.id_to_token(*i).unwrap())
-            .collect();
+        let words: Vec<String> = x.ids.iter().map(|i| e.tokenizer.id_to_token(*i).unwrap()).collect();
         // 16 - 4 specials - 2 user = 10 robot tokens: 6 said (tail), 4 unsaid (head)
-        assert_eq!(words.join(" "), "[CLS] wait what [SEP] five six seven eight nine ten [SEP] eleven twelve thirteen fourteen [SEP]");
+        assert_eq!(
+            words.join(" "),
+            "[CLS] wait what [SEP] five six seven eight nine ten [SEP] eleven twelve thirteen fourteen [SEP]"
+        );
         let long_user = "word ".repeat(10_000);
         let y = e.encode(&long_user, said, unsaid).unwrap();
         assert_eq!(y.ids.len(), 16);
@@ -301,14 +235,10 @@ mod tests {
         assert!(err.contains("/no/such/dir/tokenizer.json"), "{err}");
         let dir = std::env::temp_dir().join(format!("bargein-lex-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let err = load_tokenizer(dir.to_str().unwrap())
-            .unwrap_err()
-            .to_string();
+        let err = load_tokenizer(dir.to_str().unwrap()).unwrap_err().to_string();
         assert!(err.contains("tokenizer.json: missing file"), "{err}");
         std::fs::write(dir.join("tokenizer.json"), "{not json").unwrap();
-        let err = load_tokenizer(dir.to_str().unwrap())
-            .unwrap_err()
-            .to_string();
+        let err = load_tokenizer(dir.to_str().unwrap()).unwrap_err().to_string();
         assert!(err.contains("not a usable tokenizer"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -122,20 +122,13 @@ pub fn summarize(frames: &[Frame], robot_level_db: Option<f32>) -> Option<Acoust
         let m = seg.len() as f32;
         let per = N_MELS / BANDS;
         for (band, slot) in tok[..BANDS].iter_mut().enumerate() {
-            let sum: f32 = seg
-                .iter()
-                .map(|f| f.log_mel[band * per..(band + 1) * per].iter().sum::<f32>())
-                .sum();
+            let sum: f32 = seg.iter().map(|f| f.log_mel[band * per..(band + 1) * per].iter().sum::<f32>()).sum();
             *slot = (sum / (m * per as f32) + 8.0) / 4.0;
         }
         let (e_mean, e_std) = mean_std(seg.iter().map(|f| f.energy_db));
         tok[20] = (e_mean + 40.0) / 20.0;
         tok[21] = e_std / 10.0;
-        let (p_mean, p_std) = mean_std(
-            seg.iter()
-                .filter(|f| f.voiced())
-                .map(|f| semitones(f.pitch_hz)),
-        );
+        let (p_mean, p_std) = mean_std(seg.iter().filter(|f| f.voiced()).map(|f| semitones(f.pitch_hz)));
         tok[22] = p_mean / 12.0;
         tok[23] = p_std / 12.0;
         tok[24] = seg.iter().filter(|f| f.voiced()).count() as f32 / m;
@@ -173,11 +166,7 @@ mod tests {
         let up = summarize(&frames(&glide(150.0, 250.0, 1.0)), None).unwrap();
         let down = summarize(&frames(&glide(250.0, 150.0, 1.0)), None).unwrap();
         assert!(up.prosody.pitch_slope_st_per_s > 5.0, "{:?}", up.prosody);
-        assert!(
-            down.prosody.pitch_slope_st_per_s < -5.0,
-            "{:?}",
-            down.prosody
-        );
+        assert!(down.prosody.pitch_slope_st_per_s < -5.0, "{:?}", down.prosody);
         assert!(up.prosody.voiced_fraction > 0.9);
         assert!((up.prosody.duration_s - 0.98).abs() < 0.011);
     }

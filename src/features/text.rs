@@ -46,10 +46,7 @@ pub fn normalize(text: &str) -> String {
 /// Number of words in a user's speech that count for the backchannel rule: normalised words
 /// other than fillers ("um yeah" is one word, "uh-huh" is one word).
 pub fn counted_words(text: &str) -> usize {
-    normalize_words(text)
-        .iter()
-        .filter(|w| !FILLERS.contains(&w.as_str()))
-        .count()
+    normalize_words(text).iter().filter(|w| !FILLERS.contains(&w.as_str())).count()
 }
 
 /// True when the word ends with one of [`RESUME_PUNCTUATION`], ignoring closing quotes and
@@ -68,10 +65,7 @@ mod tests {
         assert_eq!(normalize("Yeah, that's FINE!"), "yeah that's fine");
         assert_eq!(normalize("Mm-hm."), "mm-hm");
         assert_eq!(normalize("what abo-"), "what abo");
-        assert_eq!(
-            normalize("Luna\u{2019}s  list -- twelve?"),
-            "luna's list twelve"
-        );
+        assert_eq!(normalize("Luna\u{2019}s  list -- twelve?"), "luna's list twelve");
         assert_eq!(normalize("..."), "");
     }
 

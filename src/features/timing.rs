@@ -26,11 +26,9 @@ impl SpeechClock {
                 let n = (elapsed_s * rate).round();
                 (n.max(0.0) as usize).min(total_words)
             }
-            SpeechClock::WordTimes { starts, .. } => starts
-                .iter()
-                .take_while(|&&s| s < elapsed_s)
-                .count()
-                .min(total_words),
+            SpeechClock::WordTimes { starts, .. } => {
+                starts.iter().take_while(|&&s| s < elapsed_s).count().min(total_words)
+            }
         }
     }
 
@@ -86,11 +84,7 @@ pub fn timing_features(
         clip(overlap_s.unwrap_or(0.0) / 3.0),
         clip(user_words as f64 / 10.0),
         clip(words_per_s / 3.0),
-        if total_words == 0 {
-            0.0
-        } else {
-            said_words as f32 / total_words as f32
-        },
+        if total_words == 0 { 0.0 } else { said_words as f32 / total_words as f32 },
     ]
 }
 
@@ -109,10 +103,7 @@ mod tests {
 
     #[test]
     fn word_time_clock() {
-        let c = SpeechClock::WordTimes {
-            starts: vec![0.0, 0.4, 0.9, 1.5],
-            end: 2.0,
-        };
+        let c = SpeechClock::WordTimes { starts: vec![0.0, 0.4, 0.9, 1.5], end: 2.0 };
         assert_eq!(c.said_words(0.5, 4), 2);
         assert_eq!(c.said_words(0.4, 4), 1);
         assert!((c.remaining_s(0.5, 2, 4) - 1.5).abs() < 1e-12);

@@ -66,10 +66,7 @@ impl fmt::Display for Strategy {
 impl FromStr for Strategy {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Strategy::ALL
-            .into_iter()
-            .find(|x| x.as_str() == s)
-            .ok_or_else(|| format!("unknown strategy {s:?}"))
+        Strategy::ALL.into_iter().find(|x| x.as_str() == s).ok_or_else(|| format!("unknown strategy {s:?}"))
     }
 }
 
@@ -86,10 +83,7 @@ pub struct PolicyConfig {
 
 impl Default for PolicyConfig {
     fn default() -> Self {
-        PolicyConfig {
-            backchannel_max_words: 2,
-            wrap_up_before_s: 5.0,
-        }
+        PolicyConfig { backchannel_max_words: 2, wrap_up_before_s: 5.0 }
     }
 }
 
@@ -108,14 +102,10 @@ impl Policy {
     /// `elapsed_s` seconds into the robot's turn.
     pub fn choose(&self, intent: Intent, user_words: usize, elapsed_s: f64) -> Strategy {
         match intent {
-            Intent::Agreement if user_words <= self.config.backchannel_max_words => {
-                Strategy::Continue
-            }
+            Intent::Agreement if user_words <= self.config.backchannel_max_words => Strategy::Continue,
             Intent::Agreement | Intent::Assistance => Strategy::AckAndContinue,
             Intent::Clarification => Strategy::ClarifyAndContinue,
-            Intent::Disruptive if elapsed_s < self.config.wrap_up_before_s => {
-                Strategy::AckAndWrapUp
-            }
+            Intent::Disruptive if elapsed_s < self.config.wrap_up_before_s => Strategy::AckAndWrapUp,
             Intent::Disruptive => Strategy::YieldImmediately,
         }
     }
@@ -143,10 +133,7 @@ pub fn acceptable(intent: Intent, strategy: Strategy) -> bool {
             matches!(strategy, Continue | AckAndContinue | Ignore)
         }
         Intent::Clarification | Intent::Disruptive => {
-            matches!(
-                strategy,
-                ClarifyAndContinue | YieldImmediately | AckAndWrapUp
-            )
+            matches!(strategy, ClarifyAndContinue | YieldImmediately | AckAndWrapUp)
         }
     }
 }
@@ -192,22 +179,14 @@ mod tests {
 
     #[test]
     fn thresholds_configurable() {
-        let p = Policy::new(PolicyConfig {
-            backchannel_max_words: 3,
-            wrap_up_before_s: 2.0,
-        });
+        let p = Policy::new(PolicyConfig { backchannel_max_words: 3, wrap_up_before_s: 2.0 });
         assert_eq!(p.choose(Agreement, 3, 3.0), Continue);
         assert_eq!(p.choose(Disruptive, 3, 3.0), YieldImmediately);
     }
 
     #[test]
     fn detection_rules() {
-        assert_eq!(
-            Policy::for_detection(&Detection::Wakeword {
-                word: "stop".into()
-            }),
-            Some(YieldImmediately)
-        );
+        assert_eq!(Policy::for_detection(&Detection::Wakeword { word: "stop".into() }), Some(YieldImmediately));
         assert_eq!(Policy::for_detection(&Detection::FinishUp), Some(FinishUp));
         assert_eq!(Policy::for_detection(&Detection::TooEarly), Some(Ignore));
         assert_eq!(Policy::for_detection(&Detection::NoWords), Some(Ignore));
@@ -217,27 +196,15 @@ mod tests {
     #[test]
     fn successful_handling_table() {
         for s in Strategy::ALL {
-            assert_eq!(
-                acceptable(Agreement, s),
-                matches!(s, Continue | AckAndContinue | Ignore | FinishUp)
-            );
-            assert_eq!(
-                acceptable(Assistance, s),
-                matches!(s, Continue | AckAndContinue | Ignore | FinishUp)
-            );
+            assert_eq!(acceptable(Agreement, s), matches!(s, Continue | AckAndContinue | Ignore | FinishUp));
+            assert_eq!(acceptable(Assistance, s), matches!(s, Continue | AckAndContinue | Ignore | FinishUp));
             assert_eq!(
                 acceptable(Clarification, s),
-                matches!(
-                    s,
-                    ClarifyAndContinue | YieldImmediately | AckAndWrapUp | FinishUp
-                )
+                matches!(s, ClarifyAndContinue | YieldImmediately | AckAndWrapUp | FinishUp)
             );
             assert_eq!(
                 acceptable(Disruptive, s),
-                matches!(
-                    s,
-                    ClarifyAndContinue | YieldImmediately | AckAndWrapUp | FinishUp
-                )
+                matches!(s, ClarifyAndContinue | YieldImmediately | AckAndWrapUp | FinishUp)
             );
         }
         for s in Strategy::ALL {

@@ -28,22 +28,14 @@ pub const INTERRUPTED: &str = "[interrupted]";
 /// with a punctuation mark, or 0 when none does.
 pub fn resume_point(words: &[&str], said: usize) -> usize {
     let said = said.min(words.len());
-    words[..said]
-        .iter()
-        .rposition(|w| ends_with_resume_punctuation(w))
-        .map_or(0, |i| i + 1)
+    words[..said].iter().rposition(|w| ends_with_resume_punctuation(w)).map_or(0, |i| i + 1)
 }
 
 /// Index one past the end of the sentence that starts at `from` (a word ending in `.`, `!` or
 /// `?`), or the end of the utterance.
 pub fn sentence_end(words: &[&str], from: usize) -> usize {
-    let trimmed = |w: &str| {
-        w.trim_end_matches(['"', '\'', ')', ']', '\u{201d}', '\u{2019}'])
-            .to_string()
-    };
-    (from..words.len())
-        .find(|&i| trimmed(words[i]).ends_with(['.', '!', '?']))
-        .map_or(words.len(), |i| i + 1)
+    let trimmed = |w: &str| w.trim_end_matches(['"', '\'', ')', ']', '\u{201d}', '\u{2019}']).to_string();
+    (from..words.len()).find(|&i| trimmed(words[i]).ends_with(['.', '!', '?'])).map_or(words.len(), |i| i + 1)
 }
 
 /// The sentence a clarification most likely asks about, as a word range, when `said` words
@@ -51,16 +43,8 @@ pub fn sentence_end(words: &[&str], from: usize) -> usize {
 /// of the next had been said.
 pub fn asked_sentence(words: &[&str], said: usize) -> (usize, usize) {
     let said = said.min(words.len());
-    let is_end = |w: &str| {
-        w.trim_end_matches(['"', '\'', ')', ']', '\u{201d}', '\u{2019}'])
-            .ends_with(['.', '!', '?'])
-    };
-    let start_of = |i: usize| {
-        words[..i]
-            .iter()
-            .rposition(|w| is_end(w))
-            .map_or(0, |j| j + 1)
-    };
+    let is_end = |w: &str| w.trim_end_matches(['"', '\'', ')', ']', '\u{201d}', '\u{2019}']).ends_with(['.', '!', '?']);
+    let start_of = |i: usize| words[..i].iter().rposition(|w| is_end(w)).map_or(0, |j| j + 1);
     let current = start_of(said);
     if said - current < 3 && current > 0 {
         (start_of(current - 1), current)
@@ -112,11 +96,7 @@ impl Utterance {
     pub fn new(text: impl Into<String>, words_per_s: f64) -> Utterance {
         let text = text.into();
         let words = robot_words(&text).len();
-        Utterance {
-            text,
-            words,
-            est_s: speaking_time(words, words_per_s),
-        }
+        Utterance { text, words, est_s: speaking_time(words, words_per_s) }
     }
 }
 
@@ -158,29 +138,14 @@ pub struct Responder {
 
 const AGREEMENT_ACKS: &[&str] = &["Yes.", "Sure.", "Uh-huh.", "Ya.", "Mm-hm.", "Right."];
 const ASSISTANCE_ACKS: &[&str] = &["Yeah.", "Yes.", "Thanks.", "Thank you.", "Right, thanks."];
-const CLARIFY_LEADS: &[&str] = &[
-    "Let me say that again:",
-    "To be clear:",
-    "What I said was:",
-    "Sorry, I meant:",
-];
-const WRAP_UP_LEADS: &[&str] = &[
-    "Let me finish my thought.",
-    "Let me just finish this thought.",
-    "One second, let me finish.",
-];
+const CLARIFY_LEADS: &[&str] = &["Let me say that again:", "To be clear:", "What I said was:", "Sorry, I meant:"];
+const WRAP_UP_LEADS: &[&str] =
+    &["Let me finish my thought.", "Let me just finish this thought.", "One second, let me finish."];
 const HAND_OVER: &[&str] = &["Go ahead.", "Over to you.", "Now, go ahead."];
-const NEW_RESPONSES: &[&str] = &[
-    "Okay, understood.",
-    "Alright, let's go with that.",
-    "Sure, I hear you.",
-    "Okay, noted.",
-];
-const NEW_RESPONSES_TO_QUESTION: &[&str] = &[
-    "Good question, let me think about that.",
-    "Let me think about that for a second.",
-    "Good question.",
-];
+const NEW_RESPONSES: &[&str] =
+    &["Okay, understood.", "Alright, let's go with that.", "Sure, I hear you.", "Okay, noted."];
+const NEW_RESPONSES_TO_QUESTION: &[&str] =
+    &["Good question, let me think about that.", "Let me think about that for a second.", "Good question."];
 
 impl Responder {
     pub fn new(seed: u64) -> Responder {
@@ -212,24 +177,12 @@ impl Responder {
     }
 
     /// The plan for `strategy`, with template utterances and the LLM request where one helps.
-    pub fn plan(
-        &mut self,
-        strategy: Strategy,
-        intent: Option<Intent>,
-        turn: &Interrupted<'_>,
-    ) -> Plan {
+    pub fn plan(&mut self, strategy: Strategy, intent: Option<Intent>, turn: &Interrupted<'_>) -> Plan {
         let words = robot_words(turn.robot_text);
         let said = turn.said_words.min(words.len());
         let resume = resume_point(&words, said);
         let rate = self.words_per_s;
-        let mut plan = Plan {
-            strategy,
-            nod: false,
-            say: None,
-            resume_from: None,
-            yields: false,
-            llm_request: None,
-        };
+        let mut plan = Plan { strategy, nod: false, say: None, resume_from: None, yields: false, llm_request: None };
         match strategy {
             Strategy::FinishUp | Strategy::Ignore => {}
             Strategy::Continue => plan.resume_from = Some(resume),
@@ -258,21 +211,13 @@ impl Responder {
                 let rest = words[resume..end].join(" ");
                 let lead = self.pick(WRAP_UP_LEADS);
                 let hand = self.pick(HAND_OVER);
-                let text = if rest.is_empty() {
-                    format!("{lead} {hand}")
-                } else {
-                    format!("{lead} {rest} {hand}")
-                };
+                let text = if rest.is_empty() { format!("{lead} {hand}") } else { format!("{lead} {rest} {hand}") };
                 plan.say = Some(Utterance::new(text, rate));
                 plan.yields = true;
                 plan.llm_request = Some(self.request(PromptKind::WrapUp, turn, &words, said));
             }
             Strategy::YieldImmediately => {
-                let options = if is_question(turn.user_text) {
-                    NEW_RESPONSES_TO_QUESTION
-                } else {
-                    NEW_RESPONSES
-                };
+                let options = if is_question(turn.user_text) { NEW_RESPONSES_TO_QUESTION } else { NEW_RESPONSES };
                 plan.say = Some(Utterance::new(self.pick(options), rate));
                 plan.yields = true;
                 plan.llm_request = Some(self.request(PromptKind::NewResponse, turn, &words, said));
@@ -281,25 +226,12 @@ impl Responder {
         plan
     }
 
-    fn request(
-        &self,
-        kind: PromptKind,
-        turn: &Interrupted<'_>,
-        words: &[&str],
-        said: usize,
-    ) -> LlmRequest {
+    fn request(&self, kind: PromptKind, turn: &Interrupted<'_>, words: &[&str], said: usize) -> LlmRequest {
         let history = spoken_history(turn.history, &words[..said], turn.user_text);
         let unsaid = words[said..].join(" ");
         kind.template().render(&[
             ("robot_name", &self.robot_name),
-            (
-                "context",
-                if turn.context.is_empty() {
-                    "(not given)"
-                } else {
-                    turn.context
-                },
-            ),
+            ("context", if turn.context.is_empty() { "(not given)" } else { turn.context }),
             ("history", &format_history(&history)),
             ("unsaid", &unsaid),
             ("user_text", turn.user_text),
@@ -311,19 +243,9 @@ impl Responder {
 /// turn marked as interrupted, and the user's interruption.
 pub fn spoken_history(earlier: &[Turn], spoken: &[&str], user_text: &str) -> Vec<Turn> {
     let mut h = earlier.to_vec();
-    let robot = if spoken.is_empty() {
-        INTERRUPTED.to_string()
-    } else {
-        format!("{} {INTERRUPTED}", spoken.join(" "))
-    };
-    h.push(Turn {
-        role: Role::Robot,
-        text: robot,
-    });
-    h.push(Turn {
-        role: Role::User,
-        text: user_text.to_string(),
-    });
+    let robot = if spoken.is_empty() { INTERRUPTED.to_string() } else { format!("{} {INTERRUPTED}", spoken.join(" ")) };
+    h.push(Turn { role: Role::Robot, text: robot });
+    h.push(Turn { role: Role::User, text: user_text.to_string() });
     h
 }
 
@@ -365,12 +287,8 @@ mod tests {
     fn acknowledgements_vary_and_are_seeded() {
         let mut a = Responder::new(7);
         let mut b = Responder::new(7);
-        let xs: Vec<_> = (0..12)
-            .map(|_| a.acknowledgement(Intent::Agreement))
-            .collect();
-        let ys: Vec<_> = (0..12)
-            .map(|_| b.acknowledgement(Intent::Agreement))
-            .collect();
+        let xs: Vec<_> = (0..12).map(|_| a.acknowledgement(Intent::Agreement)).collect();
+        let ys: Vec<_> = (0..12).map(|_| b.acknowledgement(Intent::Agreement)).collect();
         assert_eq!(xs, ys);
         assert!(xs.windows(2).all(|p| p[0] != p[1]));
         let distinct: std::collections::HashSet<_> = xs.iter().collect();
@@ -395,25 +313,13 @@ mod tests {
         let say = p.say.unwrap().text;
         assert!(say.contains("I suggest a parachute."), "{say}");
         assert!(p.yields && p.resume_from.is_none());
-        let p = r.plan(
-            Strategy::ClarifyAndContinue,
-            Some(Intent::Clarification),
-            &turn,
-        );
-        assert!(p
-            .say
-            .as_ref()
-            .unwrap()
-            .text
-            .ends_with("I suggest a parachute."));
+        let p = r.plan(Strategy::ClarifyAndContinue, Some(Intent::Clarification), &turn);
+        assert!(p.say.as_ref().unwrap().text.ends_with("I suggest a parachute."));
         assert_eq!(w[p.resume_from.unwrap()], "It");
         let req = p.llm_request.unwrap();
         let user = &req.messages[1].content;
         assert!(user.contains("Next, I suggest [interrupted]"), "{user}");
-        assert!(
-            !user.contains("I suggest a parachute. It"),
-            "history holds only spoken words"
-        );
+        assert!(!user.contains("I suggest a parachute. It"), "history holds only spoken words");
         let p = r.plan(Strategy::YieldImmediately, Some(Intent::Disruptive), &turn);
         assert!(p.yields && p.say.is_some() && p.llm_request.is_some());
         assert!(

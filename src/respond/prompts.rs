@@ -53,11 +53,7 @@ impl PromptTemplate {
     pub fn parse(kind: PromptKind, text: &str) -> PromptTemplate {
         let body = text.trim_start().strip_prefix("### system").unwrap_or(text);
         let (system, user) = body.split_once("\n### user\n").unwrap_or(("", body));
-        PromptTemplate {
-            kind,
-            system: system.trim().to_string(),
-            user: user.trim().to_string(),
-        }
+        PromptTemplate { kind, system: system.trim().to_string(), user: user.trim().to_string() }
     }
 
     /// The request with `values` filled in.
@@ -65,14 +61,8 @@ impl PromptTemplate {
         LlmRequest {
             kind: self.kind,
             messages: vec![
-                Message {
-                    role: "system",
-                    content: fill(&self.system, values),
-                },
-                Message {
-                    role: "user",
-                    content: fill(&self.user, values),
-                },
+                Message { role: "system", content: fill(&self.system, values) },
+                Message { role: "user", content: fill(&self.user, values) },
             ],
         }
     }
@@ -87,11 +77,7 @@ pub fn fill(template: &str, values: &[(&str, &str)]) -> String {
         out.push_str(&rest[..open]);
         let after = &rest[open + 1..];
         match after.find('}') {
-            Some(close)
-                if after[..close]
-                    .chars()
-                    .all(|c| c.is_ascii_alphanumeric() || c == '_') =>
-            {
+            Some(close) if after[..close].chars().all(|c| c.is_ascii_alphanumeric() || c == '_') => {
                 let name = &after[..close];
                 match values.iter().find(|(k, _)| *k == name) {
                     Some((_, v)) => out.push_str(v),
@@ -126,26 +112,15 @@ mod tests {
     #[test]
     fn fill_is_single_pass() {
         let t = "a {x} b {y} {unknown} {not a name}";
-        assert_eq!(
-            fill(t, &[("x", "{y}"), ("y", "2")]),
-            "a {y} b 2 {unknown} {not a name}"
-        );
+        assert_eq!(fill(t, &[("x", "{y}"), ("y", "2")]), "a {y} b 2 {unknown} {not a name}");
     }
 
     #[test]
     fn every_prompt_has_both_sections_and_its_placeholders() {
-        for kind in [
-            PromptKind::Classify,
-            PromptKind::Clarify,
-            PromptKind::WrapUp,
-            PromptKind::NewResponse,
-        ] {
+        for kind in [PromptKind::Classify, PromptKind::Clarify, PromptKind::WrapUp, PromptKind::NewResponse] {
             let t = kind.template();
             assert!(t.system.len() > 200, "{kind:?} system");
-            assert!(
-                t.user.contains("{user_text}") && t.user.contains("{history}"),
-                "{kind:?} user"
-            );
+            assert!(t.user.contains("{user_text}") && t.user.contains("{history}"), "{kind:?} user");
         }
     }
 

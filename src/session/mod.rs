@@ -186,11 +186,7 @@ pub struct DecisionRecord {
 #[serde(tag = "detected", rename_all = "kebab-case")]
 pub enum Detected {
     /// User speech started while the robot was speaking.
-    Overlap {
-        elapsed_s: f64,
-        said_words: usize,
-        remaining_s: f64,
-    },
+    Overlap { elapsed_s: f64, said_words: usize, remaining_s: f64 },
     /// User speech started while the robot was silent: an ordinary user turn.
     UserTurn,
     /// A wakeword in a partial transcript.
@@ -258,9 +254,7 @@ impl RobotTurn {
         }
         let offset = self.clock.word_start(self.anchor_word);
         let local = offset + (t - self.anchor_t).max(0.0);
-        self.clock
-            .said_words(local, self.words)
-            .max(self.anchor_word.min(self.words))
+        self.clock.said_words(local, self.words).max(self.anchor_word.min(self.words))
     }
 
     fn remaining_at(&self, t: f64, said: usize) -> f64 {
@@ -304,8 +298,7 @@ pub struct Session {
 
 impl Session {
     pub fn new(config: SessionConfig, classifier: Box<dyn Classifier>) -> Session {
-        let mut decider =
-            Decider::with_config(classifier, config.detect.clone(), config.policy.clone());
+        let mut decider = Decider::with_config(classifier, config.detect.clone(), config.policy.clone());
         decider.words_per_s = config.words_per_s;
         let mut responder = Responder::new(config.seed);
         responder.words_per_s = config.words_per_s;
@@ -334,9 +327,7 @@ impl Session {
 
     /// True while the robot's voice is playing its planned turn.
     pub fn robot_speaking(&self) -> bool {
-        self.turn
-            .as_ref()
-            .is_some_and(|t| !t.over && t.paused_at.is_none())
+        self.turn.as_ref().is_some_and(|t| !t.over && t.paused_at.is_none())
     }
 
     /// Feeds one event; returns what the session noticed, decided and wants done.
@@ -346,19 +337,11 @@ impl Session {
             return Err(SessionError::BadTime { t });
         }
         if t < self.last_t {
-            return Err(SessionError::TimeWentBack {
-                t,
-                last: self.last_t,
-            });
+            return Err(SessionError::TimeWentBack { t, last: self.last_t });
         }
         let mut out = Vec::new();
         match event {
-            Event::RobotTurnStarted {
-                text,
-                word_times,
-                end_s,
-                ..
-            } => {
+            Event::RobotTurnStarted { text, word_times, end_s, .. } => {
                 let words = robot_words(&text).len();
                 let clock = match word_times {
                     None => SpeechClock::Rate(self.config.words_per_s),
@@ -369,9 +352,7 @@ impl Session {
                                 starts.len()
                             )));
                         }
-                        if starts.iter().any(|s| !s.is_finite() || *s < 0.0)
-                            || starts.windows(2).any(|p| p[1] < p[0])
-                        {
+                        if starts.iter().any(|s| !s.is_finite() || *s < 0.0) || starts.windows(2).any(|p| p[1] < p[0]) {
                             return Err(SessionError::BadTurn(
                                 "word_times must be finite, >= 0 and non-decreasing".into(),
                             ));
@@ -379,9 +360,7 @@ impl Session {
                         let last = starts.last().copied().unwrap_or(0.0);
                         let end = end_s.unwrap_or(last + 1.0 / self.config.words_per_s);
                         if !end.is_finite() || end < last {
-                            return Err(SessionError::BadTurn(
-                                "end_s must be finite and after the last word".into(),
-                            ));
+                            return Err(SessionError::BadTurn("end_s must be finite and after the last word".into()));
                         }
                         SpeechClock::WordTimes { starts, end }
                     }
@@ -402,10 +381,7 @@ impl Session {
             Event::TtsProgress { word, .. } => {
                 if let Some(turn) = self.turn.as_mut().filter(|tr| !tr.over) {
                     if word > turn.words {
-                        return Err(SessionError::BadProgress {
-                            word,
-                            words: turn.words,
-                        });
+                        return Err(SessionError::BadProgress { word, words: turn.words });
                     }
                     turn.anchor_word = word;
                     turn.anchor_t = t;
@@ -420,8 +396,7 @@ impl Session {
                         let remaining = turn.remaining_at(t, said);
                         let elapsed = t - turn.start_t;
                         let detector = &self.decider.detector;
-                        let keep_talking =
-                            detector.in_finish_up(remaining) || detector.too_early(elapsed);
+                        let keep_talking = detector.in_finish_up(remaining) || detector.too_early(elapsed);
                         self.overlap = Some(Overlap {
                             onset_t: t,
                             elapsed_s: elapsed,
@@ -433,17 +408,10 @@ impl Session {
                         });
                         out.push(Step::Detected {
                             t,
-                            what: Detected::Overlap {
-                                elapsed_s: elapsed,
-                                said_words: said,
-                                remaining_s: remaining,
-                            },
+                            what: Detected::Overlap { elapsed_s: elapsed, said_words: said, remaining_s: remaining },
                         });
                     }
-                    _ => out.push(Step::Detected {
-                        t,
-                        what: Detected::UserTurn,
-                    }),
+                    _ => out.push(Step::Detected { t, what: Detected::UserTurn }),
                 }
             }
             Event::UserSpeechEnded { .. } => {
@@ -456,10 +424,7 @@ impl Session {
                 if let Some(o) = self.overlap.as_ref().filter(|o| !o.decided) {
                     if let Some(word) = self.decider.detector.wakeword(&text) {
                         let o = o.clone();
-                        out.push(Step::Detected {
-                            t,
-                            what: Detected::Wakeword { word: word.clone() },
-                        });
+                        out.push(Step::Detected { t, what: Detected::Wakeword { word: word.clone() } });
                         self.decide_wakeword(t, &o, &text, &mut out);
                         return self.finish(t, out);
                     }
@@ -472,25 +437,17 @@ impl Session {
                     turn.over = true;
                     let text = turn.text.clone();
                     if self.overlap.is_none() {
-                        self.history.push(Turn {
-                            role: crate::classify::Role::Robot,
-                            text,
-                        });
+                        self.history.push(Turn { role: crate::classify::Role::Robot, text });
                     }
                 }
             }
             Event::Tick { .. } => {
                 self.check_hold(t, &mut out);
                 let timed_out = self.overlap.as_ref().is_some_and(|o| {
-                    !o.decided
-                        && o.speech_ended_t
-                            .is_some_and(|e| t - e >= self.config.asr_timeout_s)
+                    !o.decided && o.speech_ended_t.is_some_and(|e| t - e >= self.config.asr_timeout_s)
                 });
                 if timed_out {
-                    out.push(Step::Detected {
-                        t,
-                        what: Detected::AsrTimeout,
-                    });
+                    out.push(Step::Detected { t, what: Detected::AsrTimeout });
                     self.on_final(t, "", &mut out);
                 }
             }
@@ -506,10 +463,7 @@ impl Session {
     fn close_turn(&mut self, _t: f64) {
         if let Some(turn) = self.turn.take() {
             if !turn.over && self.overlap.is_none() {
-                self.history.push(Turn {
-                    role: crate::classify::Role::Robot,
-                    text: turn.text,
-                });
+                self.history.push(Turn { role: crate::classify::Role::Robot, text: turn.text });
             }
         }
     }
@@ -519,31 +473,17 @@ impl Session {
         let Some(o) = self.overlap.as_ref() else {
             return;
         };
-        if o.decided
-            || o.keep_talking
-            || t - o.onset_t < self.config.hold_s
-            || !self.robot_speaking()
-        {
+        if o.decided || o.keep_talking || t - o.onset_t < self.config.hold_s || !self.robot_speaking() {
             return;
         }
-        out.push(Step::Detected {
-            t,
-            what: Detected::Hold,
-        });
+        out.push(Step::Detected { t, what: Detected::Hold });
         self.pause(t, out);
     }
 
     fn pause(&mut self, t: f64, out: &mut Vec<Step>) {
-        if let Some(turn) = self
-            .turn
-            .as_mut()
-            .filter(|tr| !tr.over && tr.paused_at.is_none())
-        {
+        if let Some(turn) = self.turn.as_mut().filter(|tr| !tr.over && tr.paused_at.is_none()) {
             turn.paused_at = Some(turn.said_at(t));
-            out.push(Step::Action {
-                t,
-                action: Action::PauseSpeech,
-            });
+            out.push(Step::Action { t, action: Action::PauseSpeech });
         }
     }
 
@@ -564,10 +504,7 @@ impl Session {
             },
         });
         self.end_turn_spoken(o.said_words);
-        out.push(Step::Action {
-            t,
-            action: Action::Yield,
-        });
+        out.push(Step::Action { t, action: Action::Yield });
         if let Some(ov) = self.overlap.as_mut() {
             ov.decided = true;
         }
@@ -579,16 +516,11 @@ impl Session {
             let words = robot_words(&turn.text);
             let spoken = words[..said.min(words.len())].join(" ");
             let text = if said < words.len() {
-                format!("{spoken} {}", crate::respond::INTERRUPTED)
-                    .trim()
-                    .to_string()
+                format!("{spoken} {}", crate::respond::INTERRUPTED).trim().to_string()
             } else {
                 spoken
             };
-            self.history.push(Turn {
-                role: crate::classify::Role::Robot,
-                text,
-            });
+            self.history.push(Turn { role: crate::classify::Role::Robot, text });
             turn.over = true;
         }
     }
@@ -597,10 +529,7 @@ impl Session {
         let Some(o) = self.overlap.clone() else {
             // the user spoke while the robot was silent: an ordinary turn for the host
             if !text.trim().is_empty() {
-                self.history.push(Turn {
-                    role: crate::classify::Role::User,
-                    text: text.to_string(),
-                });
+                self.history.push(Turn { role: crate::classify::Role::User, text: text.to_string() });
             }
             return;
         };
@@ -618,11 +547,7 @@ impl Session {
         };
         if o.decided {
             // a wakeword already made the robot yield: now answer what was said
-            let plan = self.responder.plan(
-                Strategy::YieldImmediately,
-                Some(Intent::Disruptive),
-                &interrupted,
-            );
+            let plan = self.responder.plan(Strategy::YieldImmediately, Some(Intent::Disruptive), &interrupted);
             if let Some(say) = plan.say {
                 out.push(Step::Action {
                     t,
@@ -635,10 +560,7 @@ impl Session {
                     },
                 });
             }
-            self.history.push(Turn {
-                role: crate::classify::Role::User,
-                text: text.to_string(),
-            });
+            self.history.push(Turn { role: crate::classify::Role::User, text: text.to_string() });
             return;
         }
         let q = Query {
@@ -711,10 +633,7 @@ impl Session {
             Strategy::AckAndContinue | Strategy::ClarifyAndContinue => {
                 self.pause(t, out);
                 if decision.strategy == Strategy::AckAndContinue {
-                    out.push(Step::Action {
-                        t,
-                        action: Action::Nod,
-                    });
+                    out.push(Step::Action { t, action: Action::Nod });
                     speak(Purpose::Acknowledgement, out, &plan);
                 } else {
                     speak(Purpose::Clarification, out, &plan);
@@ -729,26 +648,17 @@ impl Session {
                 self.pause(t, out);
                 speak(Purpose::WrapUp, out, &plan);
                 self.end_turn_spoken(o.said_words);
-                out.push(Step::Action {
-                    t,
-                    action: Action::Yield,
-                });
+                out.push(Step::Action { t, action: Action::Yield });
             }
             Strategy::YieldImmediately => {
                 self.pause(t, out);
                 self.end_turn_spoken(o.said_words);
-                out.push(Step::Action {
-                    t,
-                    action: Action::Yield,
-                });
+                out.push(Step::Action { t, action: Action::Yield });
                 speak(Purpose::NewResponse, out, &plan);
             }
         }
         if !text.trim().is_empty() && decision.strategy.ends_turn() {
-            self.history.push(Turn {
-                role: crate::classify::Role::User,
-                text: text.to_string(),
-            });
+            self.history.push(Turn { role: crate::classify::Role::User, text: text.to_string() });
         }
     }
 
@@ -761,20 +671,14 @@ impl Session {
                 // nothing of the plan is left to say: the turn ends with what was just said
                 let text = turn.text.clone();
                 turn.over = true;
-                self.history.push(Turn {
-                    role: crate::classify::Role::Robot,
-                    text,
-                });
+                self.history.push(Turn { role: crate::classify::Role::Robot, text });
                 return;
             }
             let text = robot_words(&turn.text)[word..].join(" ");
             turn.paused_at = None;
             turn.anchor_word = word;
             turn.anchor_t = t + after_s;
-            out.push(Step::Action {
-                t,
-                action: Action::ResumeFrom { word, text },
-            });
+            out.push(Step::Action { t, action: Action::ResumeFrom { word, text } });
         }
     }
 }

@@ -61,18 +61,11 @@ pub struct ScriptUser {
 #[derive(Debug, thiserror::Error)]
 pub enum ScriptError {
     #[error("{path}: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
+    Io { path: String, source: std::io::Error },
     #[error("{path}: not a valid script: {reason}")]
     Invalid { path: String, reason: String },
     #[error("{path}: turn {turn}: {source}")]
-    Session {
-        path: String,
-        turn: usize,
-        source: SessionError,
-    },
+    Session { path: String, turn: usize, source: SessionError },
 }
 
 impl Script {
@@ -80,17 +73,10 @@ impl Script {
     pub fn load(path: impl AsRef<Path>) -> Result<Script, ScriptError> {
         let p = path.as_ref();
         let name = p.display().to_string();
-        let bytes = std::fs::read(p).map_err(|source| ScriptError::Io {
-            path: name.clone(),
-            source,
-        })?;
-        let script: Script = serde_json::from_slice(&bytes).map_err(|e| ScriptError::Invalid {
-            path: name.clone(),
-            reason: e.to_string(),
-        })?;
-        script
-            .check()
-            .map_err(|reason| ScriptError::Invalid { path: name, reason })?;
+        let bytes = std::fs::read(p).map_err(|source| ScriptError::Io { path: name.clone(), source })?;
+        let script: Script = serde_json::from_slice(&bytes)
+            .map_err(|e| ScriptError::Invalid { path: name.clone(), reason: e.to_string() })?;
+        script.check().map_err(|reason| ScriptError::Invalid { path: name, reason })?;
         Ok(script)
     }
 
@@ -117,17 +103,10 @@ impl Script {
             let mut last_end = f64::NEG_INFINITY;
             for u in &turn.user {
                 if !(pos(u.at) && u.duration_s.is_finite() && u.duration_s > 0.0) {
-                    return Err(format!(
-                        "turn {}: user speech needs at >= 0 and duration_s > 0",
-                        i + 1
-                    ));
+                    return Err(format!("turn {}: user speech needs at >= 0 and duration_s > 0", i + 1));
                 }
                 if u.at < last_end {
-                    return Err(format!(
-                        "turn {}: user speech at {} overlaps the previous one",
-                        i + 1,
-                        u.at
-                    ));
+                    return Err(format!("turn {}: user speech at {} overlaps the previous one", i + 1, u.at));
                 }
                 last_end = u.at + u.duration_s;
             }
@@ -162,14 +141,8 @@ enum Voice {
 }
 
 /// Replays `script` with `classifier`; returns the whole timeline.
-pub fn simulate(
-    script: &Script,
-    classifier: Box<dyn Classifier>,
-) -> Result<Vec<TimelineEntry>, ScriptError> {
-    script.check().map_err(|reason| ScriptError::Invalid {
-        path: "script".into(),
-        reason,
-    })?;
+pub fn simulate(script: &Script, classifier: Box<dyn Classifier>) -> Result<Vec<TimelineEntry>, ScriptError> {
+    script.check().map_err(|reason| ScriptError::Invalid { path: "script".into(), reason })?;
     let rate = script.config.words_per_s;
     let mut session = Session::new(script.config.clone(), classifier);
     let mut timeline = Vec::new();
@@ -192,55 +165,35 @@ pub fn simulate(
                 }
                 let shown = ((uw.len() as f64) * (tp - t0) / u.duration_s).ceil() as usize;
                 if shown > 0 {
-                    user_events.push(Event::AsrPartial {
-                        t: tp,
-                        text: uw[..shown.min(uw.len())].join(" "),
-                    });
+                    user_events.push(Event::AsrPartial { t: tp, text: uw[..shown.min(uw.len())].join(" ") });
                 }
                 k += 1;
             }
             user_events.push(Event::UserSpeechEnded { t: t1 });
-            user_events.push(Event::AsrFinal {
-                t: t1 + script.asr_latency_s,
-                text: u.text.clone(),
-            });
+            user_events.push(Event::AsrFinal { t: t1 + script.asr_latency_s, text: u.text.clone() });
         }
         user_events.sort_by(|a, b| a.t().total_cmp(&b.t()));
         let mut pending = user_events.into_iter().peekable();
-        let mut voice = Voice::Playing {
-            from: 0,
-            since: start,
-        };
+        let mut voice = Voice::Playing { from: 0, since: start };
         let mut busy_until = start; // the robot is saying something (ack, answer, new response)
-        let mut feed =
-            |ev: Event, timeline: &mut Vec<TimelineEntry>| -> Result<Vec<Step>, ScriptError> {
-                timeline.push(TimelineEntry::Event {
-                    kind: "event",
-                    event: ev.clone(),
-                });
-                let steps = session.handle(ev).map_err(|source| ScriptError::Session {
-                    path: "script".into(),
-                    turn: ti + 1,
-                    source,
-                })?;
-                timeline.extend(steps.iter().cloned().map(TimelineEntry::Step));
-                Ok(steps)
-            };
+        let mut feed = |ev: Event, timeline: &mut Vec<TimelineEntry>| -> Result<Vec<Step>, ScriptError> {
+            timeline.push(TimelineEntry::Event { kind: "event", event: ev.clone() });
+            let steps = session.handle(ev).map_err(|source| ScriptError::Session {
+                path: "script".into(),
+                turn: ti + 1,
+                source,
+            })?;
+            timeline.extend(steps.iter().cloned().map(TimelineEntry::Step));
+            Ok(steps)
+        };
         feed(
-            Event::RobotTurnStarted {
-                t: start,
-                text: turn.robot.clone(),
-                word_times: None,
-                end_s: None,
-            },
+            Event::RobotTurnStarted { t: start, text: turn.robot.clone(), word_times: None, end_s: None },
             &mut timeline,
         )?;
         let mut last_t = start;
         loop {
             let finish_t = match voice {
-                Voice::Playing { from, since } => {
-                    Some(since + (words - from.min(words)) as f64 / rate)
-                }
+                Voice::Playing { from, since } => Some(since + (words - from.min(words)) as f64 / rate),
                 _ => None,
             };
             let next_user_t = pending.peek().map(Event::t);
@@ -272,10 +225,7 @@ pub fn simulate(
                             last_t = last_t.max(busy_until);
                         }
                         Action::ResumeFrom { word, .. } => {
-                            voice = Voice::Playing {
-                                from: word,
-                                since: busy_until.max(t),
-                            };
+                            voice = Voice::Playing { from: word, since: busy_until.max(t) };
                         }
                         Action::Yield => voice = Voice::Done,
                         Action::Nod => {}
@@ -330,9 +280,7 @@ impl std::fmt::Display for TimelineEntry {
             }
             TimelineEntry::Step(Step::Decided { t, decision }) => {
                 let intent = decision.intent.map_or("-".to_string(), |i| i.to_string());
-                let conf = decision
-                    .confidence
-                    .map_or(String::new(), |c| format!(" ({c:.2})"));
+                let conf = decision.confidence.map_or(String::new(), |c| format!(" ({c:.2})"));
                 write!(
                     f,
                     "{t:7.2}  DECIDE    {:?}: {intent}{conf} by {} -> {}",
