@@ -1,6 +1,7 @@
 //! Voice activity detection on acoustic frames, with hangover, and the overlap onset.
 //!
-//! Per frame, speech is likely when its energy clears an adaptive threshold: the higher of the
+//! Per frame, speech is likely when its speech-band level (250-4000 Hz, `Frame::band_db`)
+//! clears an adaptive threshold: the higher of the
 //! background floor (10th percentile of recent non-speech frame energies) plus `margin_db`, and
 //! the level of the loud part of the background (90th percentile: the robot's own voice leaking
 //! into the microphone, babble, music) plus `leak_margin_db` — and the frame is voiced, or clears
@@ -32,6 +33,10 @@ pub struct VadConfig {
     pub onset_lead_s: f64,
     /// Frames quieter than this (dBFS) are never speech.
     pub min_db: f32,
+    /// On a confirmed start, step back over up to this many frames whose level is still
+    /// within `backtrack_db` of the threshold (the weak start of a word).
+    pub backtrack: usize,
+    pub backtrack_db: f32,
 }
 
 impl Default for VadConfig {
@@ -48,6 +53,8 @@ impl Default for VadConfig {
             hangover: 25,
             onset_lead_s: 0.0,
             min_db: -60.0,
+            backtrack: 15,
+            backtrack_db: 4.0,
         }
     }
 }
@@ -69,6 +76,8 @@ pub struct Vad {
     bg_len: usize,
     sorted: Vec<f32>,
     recent: Vec<bool>,
+    /// Band level and threshold of the last frames, for backtracking.
+    levels: Vec<(f32, f32)>,
     frame: usize,
     in_speech: bool,
     quiet_run: usize,
@@ -83,6 +92,7 @@ impl Vad {
             background: vec![0.0; history],
             sorted: Vec::with_capacity(history),
             recent: vec![false; window],
+            levels: vec![(f32::NEG_INFINITY, f32::INFINITY); 32],
             bg_next: 0,
             bg_len: 0,
             frame: 0,
@@ -118,7 +128,7 @@ impl Vad {
         }
         let floor = self.percentile(0.1);
         let loud = self.percentile(0.9);
-        self.threshold = (floor + self.cfg.margin_db).max(loud + self.cfg.leak_margin_db).max(self.cfg.min_db);
+        self.threshold = (floor + self.cfg.margin_db).max(loud + self.cfg.leak_margin_db);
     }
 
     fn learn(&mut self, energy: f32) {
@@ -137,16 +147,18 @@ impl Vad {
         let i = self.frame;
         self.frame += 1;
         if i < self.cfg.warmup {
-            self.learn(f.energy_db);
+            self.learn(f.band_db);
             self.update_threshold();
             return (false, None);
         }
-        let e = f.energy_db;
-        let likely = e >= self.cfg.min_db
+        let e = f.band_db;
+        let likely = f.energy_db >= self.cfg.min_db
             && e > self.threshold
             && (f.voicing >= self.cfg.voicing_gate || e > self.threshold + self.cfg.strong_db);
         let w = self.recent.len();
         self.recent[i % w] = likely;
+        let nl = self.levels.len();
+        self.levels[i % nl] = (e, self.threshold);
         let mut event = None;
         if self.in_speech {
             if likely {
@@ -169,7 +181,16 @@ impl Vad {
             let count = self.recent.iter().filter(|x| **x).count();
             if filled && count >= self.cfg.confirm {
                 // the onset is the first likely frame of the window
-                let start = (i + 1 - w..=i).find(|j| self.recent[j % w]).unwrap_or(i);
+                let mut start = (i + 1 - w..=i).find(|j| self.recent[j % w]).unwrap_or(i);
+                let limit = start.saturating_sub(self.cfg.backtrack.min(nl - w - 1)).max(self.cfg.warmup);
+                while start > limit {
+                    let (level, thr) = self.levels[(start - 1) % nl];
+                    if level > thr - self.cfg.backtrack_db {
+                        start -= 1;
+                    } else {
+                        break;
+                    }
+                }
                 self.in_speech = true;
                 self.quiet_run = 0;
                 event = Some(VadEvent::SpeechStart { frame: start, t_s: self.onset_time(start) });

@@ -47,6 +47,10 @@ pub struct Frame {
     /// Voicing probability (normalised autocorrelation peak), 0..1.
     pub voicing: f32,
     pub flux: f32,
+    /// Power in the speech band (mel filters centred 250-4000 Hz), dB (uncalibrated: a full-scale
+    /// sine in the band is about +46 dB). Low-frequency rumble and hiss outside the band do not
+    /// count, which makes it the VAD's level.
+    pub band_db: f32,
 }
 
 impl Frame {
@@ -64,6 +68,8 @@ pub fn frame_start_s(i: usize) -> f64 {
 #[derive(Debug, Clone)]
 pub struct MelBank {
     pub filters: Vec<(usize, Vec<f64>)>,
+    /// Filters whose centre lies in 250-4000 Hz.
+    pub speech_band: std::ops::Range<usize>,
 }
 
 pub fn hz_to_mel(f: f64) -> f64 {
@@ -104,7 +110,9 @@ impl MelBank {
                 (first, row)
             })
             .collect();
-        MelBank { filters }
+        let first = (0..N_MELS).find(|&k| points[k + 1] >= 250.0).unwrap_or(0);
+        let end = (0..N_MELS).find(|&k| points[k + 1] > 4000.0).unwrap_or(N_MELS);
+        MelBank { filters, speech_band: first..end }
     }
 }
 
@@ -201,13 +209,18 @@ impl FrameExtractor {
             .process_with_scratch(&mut self.frame_in, &mut self.spectrum, &mut self.scratch_fwd)
             .expect("fixed sizes");
         let mut log_mel = [0f32; N_MELS];
+        let mut band = 0.0f64;
         for (k, (first, row)) in self.mel.filters.iter().enumerate() {
             let mut acc = 0.0f64;
             for (j, w) in row.iter().enumerate() {
                 acc += w * self.spectrum[first + j].norm_sqr();
             }
+            if self.mel.speech_band.contains(&k) {
+                band += acc;
+            }
             log_mel[k] = acc.max(LOG_FLOOR).ln() as f32;
         }
+        let band_db = (10.0 * (band + 1e-12).log10()) as f32;
         // autocorrelation of the windowed frame, DC bin removed
         for (o, s) in self.acf_spec.iter_mut().zip(&self.spectrum) {
             *o = Complex::new(s.norm_sqr(), 0.0);
@@ -223,7 +236,7 @@ impl FrameExtractor {
         };
         self.prev_log_mel = Some(log_mel);
         self.frames_out += 1;
-        Frame { log_mel, energy_db, pitch_hz, voicing, flux }
+        Frame { log_mel, energy_db, pitch_hz, voicing, flux, band_db }
     }
 
     fn pitch(&self, energy_db: f32) -> (f32, f32) {
