@@ -98,13 +98,16 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
         Command::Render { data, out, seed, limit, threads, negatives, negative_seconds, negative_snr } => {
             render(&data, &out, seed, limit, threads, negatives, negative_seconds, negative_snr)
         }
-        Command::EvalVad { data, negatives, json } => {
+        Command::EvalVad { data, negatives, vad, json } => {
+            let cfg: bargein::detect::vad::VadConfig = match vad {
+                Some(j) => serde_json::from_str(&j).map_err(|e| bad(anyhow!("--vad: {e}")))?,
+                None => bargein::detect::vad::VadConfig::default(),
+            };
             let mut clips = manifest_clips(&data, true)?;
             if let Some(n) = &negatives {
                 clips.extend(manifest_clips(n, false)?);
             }
-            let report =
-                bargein::eval::vad::evaluate_vad(&clips, &bargein::detect::vad::VadConfig::default()).map_err(bad)?;
+            let report = bargein::eval::vad::evaluate_vad(&clips, &cfg).map_err(bad)?;
             if json {
                 println!("{}", serde_json::to_string(&report).map_err(super::internal)?);
             } else {

@@ -126,6 +126,9 @@ pub enum Command {
         /// negatives.jsonl from `render --negatives`.
         #[arg(long)]
         negatives: Option<PathBuf>,
+        /// VAD settings as JSON, over the defaults (e.g. '{"margin_db": 7}').
+        #[arg(long)]
+        vad: Option<String>,
         #[arg(long)]
         json: bool,
     },

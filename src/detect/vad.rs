@@ -42,8 +42,8 @@ pub struct VadConfig {
 impl Default for VadConfig {
     fn default() -> Self {
         VadConfig {
-            margin_db: 9.0,
-            leak_margin_db: 6.0,
+            margin_db: 6.0,
+            leak_margin_db: 5.0,
             strong_db: 6.0,
             voicing_gate: 0.4,
             history: 200,
