@@ -190,3 +190,40 @@ mod tests {
         assert!(d.decide_with_intent(&Query::new(text, 6.5, "no")).unwrap().intent().is_some());
     }
 }
+
+/// The acoustic input of one interruption, from the microphone audio around it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AudioInput {
+    /// Onset and end of the user's speech found by the VAD (seconds into the clip).
+    pub onset_s: f64,
+    pub end_s: f64,
+    pub summary: crate::features::summary::AcousticSummary,
+}
+
+/// Runs detect (VAD) and features (frames, summary) on 16 kHz audio: the first stretch of
+/// speech the VAD finds, from its onset to its end (or the end of the clip), summarised.
+/// `None` when the VAD finds no speech.
+pub fn audio_input(
+    samples_16k: &[f32],
+    vad: &crate::detect::vad::VadConfig,
+    robot_level_db: Option<f32>,
+) -> Option<AudioInput> {
+    use crate::detect::vad::{Vad, VadEvent};
+    use crate::features::acoustic::{frame_start_s, FrameExtractor};
+    let mut fx = FrameExtractor::new();
+    let mut frames = Vec::with_capacity(samples_16k.len() / crate::features::acoustic::HOP + 1);
+    fx.push(samples_16k, &mut frames);
+    let mut v = Vad::new(vad.clone());
+    let (mut start, mut end) = (None, None);
+    for f in &frames {
+        match v.push(f).1 {
+            Some(VadEvent::SpeechStart { frame, .. }) if start.is_none() => start = Some(frame),
+            Some(VadEvent::SpeechEnd { frame, .. }) if start.is_some() && end.is_none() => end = Some(frame),
+            _ => {}
+        }
+    }
+    let start = start?;
+    let end = end.unwrap_or(frames.len()).max(start + 1).min(frames.len());
+    let summary = crate::features::summary::summarize(&frames[start..end], robot_level_db)?;
+    Some(AudioInput { onset_s: v.onset_time(start), end_s: frame_start_s(end), summary })
+}

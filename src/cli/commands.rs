@@ -127,6 +127,35 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
+        Command::Bench { audio, data, tokenizer, iterations, json } => {
+            let wav = std::fs::read(&audio).map_err(|e| bad(anyhow!("{}: {e}", audio.display())))?;
+            let cases = read_cases(&data).map_err(bad)?;
+            let queries: Vec<Query> = cases.iter().map(Query::from_case).collect();
+            let tok = bargein::features::lexical::load_tokenizer(&tokenizer).map_err(bad)?;
+            let encoder = bargein::features::lexical::LexicalEncoder::new(tok, Default::default()).map_err(bad)?;
+            let d = Decider::new(Box::new(RulesClassifier));
+            let r = bargein::eval::bench::run(&d, &encoder, &queries, &wav, iterations)
+                .map_err(|e| bad(anyhow!("{}: {e}", audio.display())))?;
+            if json {
+                println!("{}", serde_json::to_string(&r).map_err(super::internal)?);
+            } else {
+                println!(
+                    "classifier {}, {} iterations, clip {:.2} s at {} Hz, single thread",
+                    r.classifier, r.iterations, r.clip_seconds, r.clip_rate
+                );
+                println!("text decision   p50 {:.4} ms  p99 {:.4} ms", r.text_decision_ms.p50, r.text_decision_ms.p99);
+                println!(
+                    "audio decision  p50 {:.4} ms  p99 {:.4} ms",
+                    r.audio_decision_ms.p50, r.audio_decision_ms.p99
+                );
+                println!("all features    p50 {:.4} ms  p99 {:.4} ms", r.features_ms.p50, r.features_ms.p99);
+                for (k, v) in &r.stages_ms {
+                    println!("  {k:<30} p50 {:.4} ms  p99 {:.4} ms", v.p50, v.p99);
+                }
+                println!("throughput      {:.0} text decisions/s", r.throughput_per_s);
+            }
+            Ok(())
+        }
         Command::Simulate { file, json, events } => {
             let script = Script::load(&file).map_err(bad)?;
             let classifier: Box<dyn Classifier> = Box::new(RulesClassifier);

@@ -132,6 +132,22 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Latency of one decision with and without audio, per stage, and throughput (single thread).
+    Bench {
+        /// The audio clip of the audio decision (about 2 s).
+        #[arg(long, default_value = "tests/fixtures/audio/fx-03.wav")]
+        audio: PathBuf,
+        /// Case file whose cases are the queries.
+        #[arg(long, default_value = "tests/fixtures/cases.jsonl")]
+        data: PathBuf,
+        /// Tokenizer folder.
+        #[arg(long, default_value = "models/minilm-l6-tokenizer")]
+        tokenizer: String,
+        #[arg(long, default_value_t = 300)]
+        iterations: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Replay a scripted conversation and print the timeline.
     Simulate {
         /// Script file (JSON), e.g. data/sessions/desert-survival.json.

@@ -2,6 +2,7 @@
 //! successful handling of the chosen strategies against the paper's baselines, stop detection,
 //! and per-case latency (DESIGN §4).
 
+pub mod bench;
 pub mod vad;
 
 use crate::classify::{ClassifyError, Intent};

@@ -124,26 +124,26 @@ impl Default for MelBank {
 
 /// Streaming frame extractor over 16 kHz samples.
 pub struct FrameExtractor {
-    fft: Arc<dyn RealToComplex<f64>>,
-    ifft: Arc<dyn ComplexToReal<f64>>,
+    fft: Arc<dyn RealToComplex<f32>>,
+    ifft: Arc<dyn ComplexToReal<f32>>,
     window: Vec<f64>,
     /// Normalised autocorrelation of the window, for the pitch correction.
     window_acf: Vec<f64>,
     mel: MelBank,
     buf: Vec<f32>,
-    frame_in: Vec<f64>,
-    spectrum: Vec<Complex<f64>>,
-    acf_spec: Vec<Complex<f64>>,
-    acf: Vec<f64>,
-    scratch_fwd: Vec<Complex<f64>>,
-    scratch_inv: Vec<Complex<f64>>,
+    frame_in: Vec<f32>,
+    spectrum: Vec<Complex<f32>>,
+    acf_spec: Vec<Complex<f32>>,
+    acf: Vec<f32>,
+    scratch_fwd: Vec<Complex<f32>>,
+    scratch_inv: Vec<Complex<f32>>,
     prev_log_mel: Option<[f32; N_MELS]>,
     frames_out: usize,
 }
 
 impl FrameExtractor {
     pub fn new() -> FrameExtractor {
-        let mut planner = RealFftPlanner::<f64>::new();
+        let mut planner = RealFftPlanner::<f32>::new();
         let fft = planner.plan_fft_forward(N_FFT);
         let ifft = planner.plan_fft_inverse(N_FFT);
         let window: Vec<f64> =
@@ -199,7 +199,7 @@ impl FrameExtractor {
         for (i, (&s, &w)) in x.iter().zip(&self.window).enumerate() {
             let s = s as f64;
             sq += s * s;
-            self.frame_in[i] = s * w;
+            self.frame_in[i] = (s * w) as f32;
         }
         self.frame_in[WIN..].fill(0.0);
         let rms = (sq / WIN as f64).sqrt();
@@ -213,7 +213,7 @@ impl FrameExtractor {
         for (k, (first, row)) in self.mel.filters.iter().enumerate() {
             let mut acc = 0.0f64;
             for (j, w) in row.iter().enumerate() {
-                acc += w * self.spectrum[first + j].norm_sqr();
+                acc += w * self.spectrum[first + j].norm_sqr() as f64;
             }
             if self.mel.speech_band.contains(&k) {
                 band += acc;
@@ -221,6 +221,12 @@ impl FrameExtractor {
             log_mel[k] = acc.max(LOG_FLOOR).ln() as f32;
         }
         let band_db = (10.0 * (band + 1e-12).log10()) as f32;
+        if energy_db < SILENCE_DBFS {
+            // too quiet to carry pitch: skip the autocorrelation
+            let flux = self.flux(&log_mel);
+            self.frames_out += 1;
+            return Frame { log_mel, energy_db, pitch_hz: 0.0, voicing: 0.0, flux, band_db };
+        }
         // autocorrelation of the windowed frame, DC bin removed
         for (o, s) in self.acf_spec.iter_mut().zip(&self.spectrum) {
             *o = Complex::new(s.norm_sqr(), 0.0);
@@ -230,23 +236,29 @@ impl FrameExtractor {
         self.acf_spec[last].im = 0.0;
         self.ifft.process_with_scratch(&mut self.acf_spec, &mut self.acf, &mut self.scratch_inv).expect("fixed sizes");
         let (pitch_hz, voicing) = self.pitch(energy_db);
-        let flux = match &self.prev_log_mel {
-            None => 0.0,
-            Some(prev) => log_mel.iter().zip(prev).map(|(a, b)| (a - b).max(0.0)).sum::<f32>() / N_MELS as f32,
-        };
-        self.prev_log_mel = Some(log_mel);
+        let flux = self.flux(&log_mel);
         self.frames_out += 1;
         Frame { log_mel, energy_db, pitch_hz, voicing, flux, band_db }
     }
 
+    /// Spectral flux against the previous frame; remembers this frame.
+    fn flux(&mut self, log_mel: &[f32; N_MELS]) -> f32 {
+        let flux = match &self.prev_log_mel {
+            None => 0.0,
+            Some(prev) => log_mel.iter().zip(prev).map(|(a, b)| (a - b).max(0.0)).sum::<f32>() / N_MELS as f32,
+        };
+        self.prev_log_mel = Some(*log_mel);
+        flux
+    }
+
     fn pitch(&self, energy_db: f32) -> (f32, f32) {
-        let r0 = self.acf[0];
+        let r0 = self.acf[0] as f64;
         if r0 <= 1e-12 {
             return (0.0, 0.0);
         }
         let lag_min = (SAMPLE_RATE / PITCH_MAX_HZ).floor() as usize;
         let lag_max = ((SAMPLE_RATE / PITCH_MIN_HZ).ceil() as usize).min(WIN - 2);
-        let r = |tau: usize| self.acf[tau] / r0 / self.window_acf[tau];
+        let r = |tau: usize| self.acf[tau] as f64 / r0 / self.window_acf[tau];
         // (score, height, interpolated lag) of the best local maximum
         let mut best: Option<(f64, f64, f64)> = None;
         for tau in lag_min.max(1)..=lag_max {

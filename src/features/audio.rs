@@ -87,6 +87,19 @@ pub fn decode_wav(bytes: &[u8]) -> Result<Audio, String> {
         ));
     }
     let channels = spec.channels as usize;
+    if spec.sample_format == hound::SampleFormat::Int && spec.bits_per_sample == 16 {
+        // fast path for the common format: the samples straight from the data chunk
+        let offset = reader.into_inner().position() as usize;
+        let data = &bytes[offset.min(bytes.len())..];
+        let frames = (data.len() / (2 * channels)).min(declared_frames as usize);
+        let scale = 1.0 / (32768.0 * channels as f32);
+        let mono: Vec<f32> = data[..frames * 2 * channels]
+            .chunks_exact(2 * channels)
+            .map(|fr| fr.chunks_exact(2).map(|b| i16::from_le_bytes([b[0], b[1]]) as f32).sum::<f32>() * scale)
+            .collect();
+        let truncated = (frames as u64) < declared_frames;
+        return Ok(Audio { samples: mono, rate: spec.sample_rate, channels: spec.channels, non_finite: 0, truncated });
+    }
     let mut mono = Vec::with_capacity(declared_frames.min(present_frames) as usize);
     let mut acc = 0.0f32;
     let mut k = 0usize;
