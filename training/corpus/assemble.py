@@ -139,14 +139,15 @@ def build():
             sys.exit(f"{c['id']}: only {len(passes)} teacher labels")
         tv = [votes[p][c["id"]] for p in passes]
         all_votes = tv + [c["writer_label"]]
-        count = collections.Counter(tv)
+        # majority of all votes (the teachers' and the writer's); the writer breaks ties
+        count = collections.Counter(all_votes)
         top = max(count.values())
         leaders = [l for l, v in count.items() if v == top]
-        label = leaders[0] if len(leaders) == 1 else (c["writer_label"] if c["writer_label"] in leaders else collections.Counter(all_votes).most_common(1)[0][0])
+        label = leaders[0] if len(leaders) == 1 else c["writer_label"]
         soft = {l: round(all_votes.count(l) / len(all_votes), 4) for l in INTENTS if l in all_votes}
         s = sum(soft.values())
         if abs(s - 1) > 1e-6:
-            soft[max(soft, key=soft.get)] += round(1 - s, 4)
+            soft[label] = round(soft[label] + 1 - s, 4)
         split = st[c["setting"]]["split"]
         if split != "test":
             r = h(c["robot_text"]) % 100
