@@ -95,7 +95,9 @@ impl Classifier for Oracle {
 fn detection_rule_edge_cases() {
     let cases = data("rules_edge_cases.jsonl");
     assert!(cases.len() >= 20);
-    let oracle = Oracle(cases.iter().map(|c| (key(&c.user_text, c.elapsed_s, c.remaining_s.unwrap()), c.label.unwrap())).collect());
+    let oracle = Oracle(
+        cases.iter().map(|c| (key(&c.user_text, c.elapsed_s, c.remaining_s.unwrap()), c.label.unwrap())).collect(),
+    );
     let d = Decider::new(Box::new(oracle));
     for c in &cases {
         let want = c.extra["expect_strategy"].as_str().unwrap();
