@@ -21,6 +21,8 @@ pub struct Query {
     /// Planned speech left; estimated when `None`.
     pub remaining_s: Option<f64>,
     pub user_text: String,
+    /// The acoustic summary of the user's speech, when the host has audio.
+    pub acoustic: Option<crate::features::summary::AcousticSummary>,
 }
 
 impl Query {
@@ -33,6 +35,7 @@ impl Query {
             said_words: None,
             remaining_s: None,
             user_text: user_text.into(),
+            acoustic: None,
         }
     }
 
@@ -45,6 +48,7 @@ impl Query {
             said_words: case.said_words,
             remaining_s: case.remaining_s,
             user_text: case.user_text.clone(),
+            acoustic: None,
         }
     }
 }
@@ -144,6 +148,7 @@ impl Decider {
                 user_text: &q.user_text,
                 elapsed_s: q.elapsed_s,
                 remaining_s: remaining,
+                acoustic: q.acoustic.as_ref(),
             };
             self.classifier.classify(&input)
         };

@@ -2,8 +2,10 @@
 //! ([`Input`]) to the four probabilities ([`Probs`]).
 
 mod rules;
+pub mod student;
 
 pub use rules::RulesClassifier;
+pub use student::StudentClassifier;
 
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -144,6 +146,8 @@ pub struct Input<'a> {
     pub elapsed_s: f64,
     /// Planned robot speech left, seconds.
     pub remaining_s: f64,
+    /// The acoustic summary of the user's overlapping speech, when there is audio.
+    pub acoustic: Option<&'a crate::features::summary::AcousticSummary>,
 }
 
 /// Why a classifier could not answer.

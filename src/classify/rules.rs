@@ -361,6 +361,7 @@ mod tests {
             user_text: user,
             elapsed_s: said as f64 / 3.0,
             remaining_s: (words.len() - said) as f64 / 3.0,
+            acoustic: None,
         };
         RulesClassifier.classify(&input).unwrap().top().0
     }

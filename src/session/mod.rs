@@ -571,6 +571,7 @@ impl Session {
             said_words: Some(o.said_words),
             remaining_s: Some(o.remaining_s),
             user_text: text.to_string(),
+            acoustic: None,
         };
         let decision = match self.decider.decide(&q) {
             Ok(d) => d,
