@@ -52,6 +52,7 @@ pub mod policy;
 pub mod render;
 pub mod respond;
 pub mod session;
+pub mod train;
 
 pub use classify::Intent;
 pub use policy::Strategy;

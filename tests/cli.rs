@@ -34,7 +34,18 @@ const ROBOT: &str = "Great! The flashlight is now on our list. Next, I suggest t
 
 #[test]
 fn classify_json_has_the_contract_keys() {
-    let out = run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.3", "--user-text", "okay", "--json"]);
+    let out = run(&[
+        "classify",
+        "--classifier",
+        "rules",
+        "--robot-text",
+        ROBOT,
+        "--elapsed",
+        "3.3",
+        "--user-text",
+        "okay",
+        "--json",
+    ]);
     let v = stdout_json(&out);
     assert_eq!(v["intent"], "cooperative-agreement");
     assert_eq!(v["strategy"], "continue");
@@ -159,8 +170,18 @@ fn classify_rules_and_overrides() {
         "--json",
     ]));
     assert_eq!(wrap["strategy"], "yield-immediately");
-    let empty =
-        stdout_json(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.0", "--user-text", "", "--json"]));
+    let empty = stdout_json(&run(&[
+        "classify",
+        "--classifier",
+        "rules",
+        "--robot-text",
+        ROBOT,
+        "--elapsed",
+        "3.0",
+        "--user-text",
+        "",
+        "--json",
+    ]));
     assert_eq!(
         (empty["strategy"].as_str(), empty["decided_by"].as_str()),
         (Some("ignore"), Some("rule")),
@@ -171,7 +192,18 @@ fn classify_rules_and_overrides() {
 #[test]
 fn classify_huge_transcript_is_decided() {
     let long = "and then we could maybe also think about the water ".repeat(1000); // 10,000 words
-    let v = stdout_json(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.0", "--user-text", &long, "--json"]));
+    let v = stdout_json(&run(&[
+        "classify",
+        "--classifier",
+        "rules",
+        "--robot-text",
+        ROBOT,
+        "--elapsed",
+        "3.0",
+        "--user-text",
+        &long,
+        "--json",
+    ]));
     assert_eq!(v["user_words"], 10_000);
     assert!(v["strategy"].is_string());
 }
@@ -282,36 +314,72 @@ fn assert_bad_input(out: &Output, names: &str) {
 fn bad_case_files_exit_2_naming_file_line_and_field() {
     let good = r#"{"id":"a","robot_text":"one two three","elapsed_s":1,"user_text":"u","label":"disruptive"}"#;
     let malformed = temp_file("malformed.jsonl", format!("{good}\n{{\"id\": \"b\", \n").as_bytes());
-    assert_bad_input(&run(&["eval", "--data", malformed.to_str().unwrap()]), "malformed.jsonl:2: not valid JSON");
+    assert_bad_input(
+        &run(&["eval", "--classifier", "rules", "--data", malformed.to_str().unwrap()]),
+        "malformed.jsonl:2: not valid JSON",
+    );
     let missing = temp_file("missing.jsonl", br#"{"id":"a","robot_text":"one two","user_text":"u"}"#);
     assert_bad_input(
         &run(&["eval", "--data", missing.to_str().unwrap()]),
         "missing.jsonl:1: field `elapsed_s`: missing",
     );
     let negative = temp_file("negative.jsonl", br#"{"id":"a","robot_text":"one two","elapsed_s":-2,"user_text":"u"}"#);
-    assert_bad_input(&run(&["eval", "--data", negative.to_str().unwrap()]), "field `elapsed_s`");
+    assert_bad_input(
+        &run(&["eval", "--classifier", "rules", "--data", negative.to_str().unwrap()]),
+        "field `elapsed_s`",
+    );
     let mut bytes = good.as_bytes().to_vec();
     bytes.extend_from_slice(b"\n{\"id\":\"b\",\"user_text\":\"\xc3\x28\"}\n");
     let binary = temp_file("binary.jsonl", &bytes);
-    assert_bad_input(&run(&["eval", "--data", binary.to_str().unwrap()]), "binary.jsonl:2: not valid UTF-8");
+    assert_bad_input(
+        &run(&["eval", "--classifier", "rules", "--data", binary.to_str().unwrap()]),
+        "binary.jsonl:2: not valid UTF-8",
+    );
     let unlabelled =
         temp_file("unlabelled.jsonl", br#"{"id":"q7","robot_text":"one two","elapsed_s":1,"user_text":"u"}"#);
-    assert_bad_input(&run(&["eval", "--data", unlabelled.to_str().unwrap()]), "\"q7\" has no label");
-    assert_bad_input(&run(&["eval", "--data", "no/such/file.jsonl"]), "no/such/file.jsonl");
+    assert_bad_input(
+        &run(&["eval", "--classifier", "rules", "--data", unlabelled.to_str().unwrap()]),
+        "\"q7\" has no label",
+    );
+    assert_bad_input(&run(&["eval", "--classifier", "rules", "--data", "no/such/file.jsonl"]), "no/such/file.jsonl");
     let empty = temp_file("empty.jsonl", b"");
-    assert_bad_input(&run(&["eval", "--data", empty.to_str().unwrap()]), "empty.jsonl");
+    assert_bad_input(&run(&["eval", "--classifier", "rules", "--data", empty.to_str().unwrap()]), "empty.jsonl");
 }
 
 #[test]
 fn bad_arguments_exit_2() {
-    assert_bad_input(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "NaN", "--user-text", "x"]), "--elapsed");
-    assert_bad_input(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "-1", "--user-text", "x"]), "--elapsed");
     assert_bad_input(
-        &run(&["classify", "--robot-text", ROBOT, "--elapsed", "1", "--user-text", "x", "--said-words", "99"]),
+        &run(&["classify", "--classifier", "rules", "--robot-text", ROBOT, "--elapsed", "NaN", "--user-text", "x"]),
+        "--elapsed",
+    );
+    assert_bad_input(
+        &run(&["classify", "--classifier", "rules", "--robot-text", ROBOT, "--elapsed", "-1", "--user-text", "x"]),
+        "--elapsed",
+    );
+    assert_bad_input(
+        &run(&[
+            "classify",
+            "--classifier",
+            "rules",
+            "--robot-text",
+            ROBOT,
+            "--elapsed",
+            "1",
+            "--user-text",
+            "x",
+            "--said-words",
+            "99",
+        ]),
         "--said-words",
     );
-    assert_bad_input(&run(&["classify", "--robot-text", "  ", "--elapsed", "1", "--user-text", "x"]), "--robot-text");
-    assert_bad_input(&run(&["classify", "--robot-text", ROBOT, "--user-text", "x"]), "--elapsed");
+    assert_bad_input(
+        &run(&["classify", "--classifier", "rules", "--robot-text", "  ", "--elapsed", "1", "--user-text", "x"]),
+        "--robot-text",
+    );
+    assert_bad_input(
+        &run(&["classify", "--classifier", "rules", "--robot-text", ROBOT, "--user-text", "x"]),
+        "--elapsed",
+    );
     assert_bad_input(&run(&["frobnicate"]), "frobnicate");
     let bad_script = temp_file(
         "script.json",

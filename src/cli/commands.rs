@@ -21,10 +21,11 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             remaining,
             context,
             classifier,
+            model,
             rules,
             json,
         } => {
-            let decider = decider(classifier, &rules)?;
+            let decider = decider(classifier, &model, &rules)?;
             if !elapsed.is_finite() || elapsed < 0.0 {
                 return Err(bad(anyhow!("--elapsed must be a finite number >= 0, got {elapsed}")));
             }
@@ -67,8 +68,8 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Eval { data, classifier, rules, json } => {
-            let decider = decider(classifier, &rules)?;
+        Command::Eval { data, classifier, model, rules, json } => {
+            let decider = decider(classifier, &model, &rules)?;
             let cases = read_cases(&data).map_err(bad)?;
             let report = evaluate(&decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", data.display())))?;
             if json {
@@ -95,6 +96,7 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
+        Command::Train { config, out } => train(&config, &out),
         Command::Render { data, out, seed, limit, threads, negatives, negative_seconds, negative_snr } => {
             render(&data, &out, seed, limit, threads, negatives, negative_seconds, negative_snr)
         }
@@ -179,7 +181,7 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
     }
 }
 
-fn decider(kind: ClassifierKind, rules: &RuleArgs) -> Result<Decider, Failure> {
+fn decider(kind: ClassifierKind, model: &std::path::Path, rules: &RuleArgs) -> Result<Decider, Failure> {
     for (name, v) in [("--finish-up", rules.finish_up), ("--min-elapsed", rules.min_elapsed)] {
         if !v.is_finite() || v < 0.0 {
             return Err(bad(anyhow!("{name} must be a finite number >= 0, got {v}")));
@@ -188,9 +190,7 @@ fn decider(kind: ClassifierKind, rules: &RuleArgs) -> Result<Decider, Failure> {
     if !rules.words_per_s.is_finite() || rules.words_per_s <= 0.0 {
         return Err(bad(anyhow!("--words-per-s must be a positive number, got {}", rules.words_per_s)));
     }
-    let classifier: Box<dyn Classifier> = match kind {
-        ClassifierKind::Rules => Box::new(RulesClassifier),
-    };
+    let classifier = classifier(kind, model)?;
     let mut detect =
         DetectConfig { finish_up_s: rules.finish_up, min_elapsed_s: rules.min_elapsed, ..DetectConfig::default() };
     if !rules.robot_names.is_empty() {
@@ -292,6 +292,90 @@ fn render(
         neg.len(),
         out.display(),
         started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// The classifier a command asked for.
+pub fn classifier(kind: ClassifierKind, model: &std::path::Path) -> Result<Box<dyn Classifier>, Failure> {
+    Ok(match kind {
+        ClassifierKind::Rules => Box::new(RulesClassifier),
+        ClassifierKind::Student => Box::new(bargein::classify::StudentClassifier::load(model).map_err(bad)?),
+    })
+}
+
+pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Failure> {
+    use bargein::train::{train, Progress, TrainConfig};
+    use indicatif::{ProgressBar, ProgressStyle};
+    let cfg = TrainConfig::load(config).map_err(bad)?;
+    let bar = ProgressBar::new(1);
+    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} steps {msg}").expect("template"));
+    let mut last_dev = String::new();
+    let report = train(&cfg, out, |p| match p {
+        Progress::Step { step, total, loss } => {
+            if bar.is_hidden() && step % 50 == 0 {
+                eprintln!("step {step}/{total} loss {loss:.4}");
+            }
+            bar.set_length(total as u64);
+            bar.set_position(step as u64);
+            bar.set_message(format!("loss {loss:.3}{last_dev}"));
+        }
+        Progress::Epoch(e) => {
+            last_dev = format!("  dev macro-F1 {:.4} (epoch {})", e.dev_macro_f1, e.epoch);
+            let line = format!(
+                "epoch {:>2}: train loss {:.4}, dev macro-F1 {:.4}, accuracy {:.4} ({:.1} s)",
+                e.epoch, e.train_loss, e.dev_macro_f1, e.dev_accuracy, e.seconds
+            );
+            if bar.is_hidden() {
+                eprintln!("{line}");
+            } else {
+                bar.println(line);
+            }
+        }
+    })
+    .map_err(|e| match e {
+        bargein::train::TrainError::Config { .. } | bargein::train::TrainError::Data(_) => bad(e),
+        other => super::internal(other),
+    })?;
+    bar.finish_and_clear();
+    // evaluate the saved model on the report sets
+    let student = bargein::classify::StudentClassifier::load(out).map_err(super::internal)?;
+    let decider = Decider::new(Box::new(student));
+    let audio = bargein::train::load_audio(&cfg.audio).map_err(super::internal)?;
+    let mut evals = serde_json::Map::new();
+    for path in &cfg.report {
+        if !path.is_file() {
+            eprintln!("bargein: note: {} not found, not reported", path.display());
+            continue;
+        }
+        let cases = read_cases(path).map_err(bad)?;
+        let text = evaluate(&decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", path.display())))?;
+        let mut entry = serde_json::json!({ "text": text });
+        if cases.iter().any(|c| audio.contains_key(&c.id)) {
+            let with =
+                bargein::eval::evaluate_with_audio(&decider, &cases, Some(&audio)).map_err(|e| bad(anyhow!("{e}")))?;
+            entry["text_audio"] = serde_json::to_value(with).map_err(super::internal)?;
+        }
+        println!("{}: macro-F1 {:.4} text only", path.display(), text.macro_f1);
+        evals.insert(path.display().to_string(), entry);
+    }
+    let card = bargein::train::model_card(&cfg, &report, &evals);
+    bargein::data::atomic_write(out.join("README.md"), card.as_bytes()).map_err(super::internal)?;
+    let metrics = serde_json::json!({ "training": report, "eval": evals });
+    bargein::data::atomic_write(
+        out.join("metrics.json"),
+        serde_json::to_string_pretty(&metrics).map_err(super::internal)?.as_bytes(),
+    )
+    .map_err(super::internal)?;
+    println!(
+        "trained {} in {:.0} s: best epoch {}, temperature {:.2}, dev ECE {:.4} -> {:.4}; wrote {}",
+        report.name,
+        report.seconds,
+        report.best_epoch,
+        report.temperature,
+        report.dev_ece_before,
+        report.dev_ece_after,
+        out.display()
     );
     Ok(())
 }

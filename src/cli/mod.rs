@@ -21,6 +21,8 @@ pub struct Cli {
 pub enum ClassifierKind {
     /// The transparent rule-based classifier.
     Rules,
+    /// The distilled student transformer (--model, default models/default).
+    Student,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -71,8 +73,11 @@ pub enum Command {
         /// Short description of the setting.
         #[arg(long, default_value = "")]
         context: String,
-        #[arg(long, value_enum, default_value_t = ClassifierKind::Rules)]
+        #[arg(long, value_enum, default_value_t = ClassifierKind::Student)]
         classifier: ClassifierKind,
+        /// Student model directory.
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
         #[command(flatten)]
         rules: RuleArgs,
         /// Print one JSON object.
@@ -84,13 +89,23 @@ pub enum Command {
         /// JSONL case file.
         #[arg(long)]
         data: PathBuf,
-        #[arg(long, value_enum, default_value_t = ClassifierKind::Rules)]
+        #[arg(long, value_enum, default_value_t = ClassifierKind::Student)]
         classifier: ClassifierKind,
+        /// Student model directory.
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
         #[command(flatten)]
         rules: RuleArgs,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
+    },
+    /// Train the student model (config in training/NAME.toml).
+    Train {
+        #[arg(long, default_value = "training/default.toml")]
+        config: PathBuf,
+        #[arg(long, default_value = "models/default")]
+        out: PathBuf,
     },
     /// Synthesise the user utterances of a case file as WAVs (espeak-ng), with robot crosstalk
     /// and noise, and record the true speech onsets.

@@ -186,6 +186,16 @@ impl Handling {
 
 /// Runs `decider` on every case and scores it.
 pub fn evaluate(decider: &Decider, cases: &[Case]) -> Result<Report, EvalError> {
+    evaluate_with_audio(decider, cases, None)
+}
+
+/// Like [`evaluate`], giving the classifier the acoustic summary of each case found in `audio`
+/// (by case id).
+pub fn evaluate_with_audio(
+    decider: &Decider,
+    cases: &[Case],
+    audio: Option<&std::collections::HashMap<String, crate::features::summary::AcousticSummary>>,
+) -> Result<Report, EvalError> {
     if cases.is_empty() {
         return Err(EvalError::Empty);
     }
@@ -196,7 +206,8 @@ pub fn evaluate(decider: &Decider, cases: &[Case]) -> Result<Report, EvalError> 
     let finish_up_s = decider.detector.config().finish_up_s;
     for case in cases {
         let truth = case.label.ok_or_else(|| EvalError::Unlabelled { id: case.id.clone() })?;
-        let q = Query::from_case(case);
+        let mut q = Query::from_case(case);
+        q.acoustic = audio.and_then(|m| m.get(&case.id)).cloned();
         let started = Instant::now();
         let decision =
             decider.decide_with_intent(&q).map_err(|source| EvalError::Classify { id: case.id.clone(), source })?;

@@ -440,6 +440,32 @@ mod tests {
     }
 
     #[test]
+    fn eight_channels_clipping_and_long_files() {
+        // 8 channels: channel k carries k/8 of a DC level; the downmix is their mean
+        let frames = 100;
+        let inter: Vec<f32> = (0..frames).flat_map(|_| (0..8).map(|k| k as f32 / 8.0)).collect();
+        let a = decode_wav(&wav_bytes(&inter, 8, 16_000, 16, false)).unwrap();
+        assert_eq!((a.channels, a.samples.len()), (8, frames));
+        assert!((a.samples[50] - 3.5 / 8.0).abs() < 1e-3);
+        // clipped float input stays in [-1, 1]
+        let a = decode_wav(&wav_bytes(&[3.0, -7.5, 0.5], 1, 16_000, 32, true)).unwrap();
+        assert_eq!(a.samples, vec![1.0, -1.0, 0.5]);
+        let fr = crate::features::acoustic::frames(&vec![1.0; 4000]);
+        assert!(fr.iter().all(|f| f.energy_db.is_finite() && f.energy_db <= 3.1));
+        // a 10-minute file decodes; a 16-minute one is refused before its samples are read
+        let ten = wav_bytes(&vec![0.1; 8_000 * 600], 1, 8_000, 16, false);
+        let a = decode_wav(&ten).unwrap();
+        assert_eq!(a.samples.len(), 8_000 * 600);
+        let frames_16k = crate::features::acoustic::frames(&resample_to_16k(&a.samples[..8_000 * 10], 8_000).unwrap());
+        assert_eq!(frames_16k.len(), 998);
+        let mut long = wav_bytes(&[0.0; 16], 1, 8_000, 16, false);
+        let declared = (8_000u32 * 16 * 60) * 2;
+        long[40..44].copy_from_slice(&declared.to_le_bytes());
+        long.resize(44 + declared as usize, 0);
+        assert!(decode_wav(&long).unwrap_err().contains("longer than"));
+    }
+
+    #[test]
     fn resampled_tone_keeps_frequency_and_level() {
         let x = tone(1000.0, 44_100, 1.0, 0.5);
         let y = resample_to_16k(&x, 44_100).unwrap();

@@ -1,5 +1,6 @@
 //! The student: a small pre-norm transformer encoder in candle over the lexical tokens, one
-//! timing token and a few acoustic tokens, classifying from the `[CLS]` position.
+//! timing token and a few acoustic tokens, classifying from the masked mean of the
+//! final states.
 //!
 //! Sequence: `[CLS] user [SEP] said [SEP] unsaid [SEP]` (lexical, with learned positions and type
 //! ids 0-2), then the timing token (type 3), then `acoustic_tokens` acoustic tokens (types 4..).
@@ -7,7 +8,7 @@
 //! names are the checkpoint keys.
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{embedding, layer_norm, linear, Embedding, LayerNorm, Linear, VarBuilder};
+use candle_nn::{embedding, linear, Embedding, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 /// Architecture, mirrored by `config.json`.
@@ -57,10 +58,48 @@ pub struct Batch {
     pub acoustic_mask: Tensor,
 }
 
+/// Layer normalisation through differentiable tensor ops. (candle-nn 0.11's `LayerNorm` module
+/// takes a fused kernel for contiguous inputs that has no backward pass: gradients silently stop
+/// there, and nothing before the norm learns.)
+struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f32,
+}
+
+impl LayerNorm {
+    fn load(size: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
+        Ok(LayerNorm {
+            weight: vb.get_with_hints(size, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(size, "bias", candle_nn::Init::Const(0.0))?,
+            eps: eps as f32,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps)
+    }
+}
+
 struct Attention {
     qkv: Linear,
     out: Linear,
     heads: usize,
+}
+
+/// Seeded dropout for training; `None` is inference (no dropout). (candle's own dropout draws
+/// from an unseedable generator, which would make training irreproducible.)
+pub struct DropoutRng<'a> {
+    pub p: f32,
+    pub rng: &'a mut rand_chacha::ChaCha8Rng,
+}
+
+fn dropout(x: &Tensor, d: &mut Option<DropoutRng<'_>>) -> Result<Tensor> {
+    use rand::Rng;
+    let Some(d) = d.as_mut().filter(|d| d.p > 0.0) else { return Ok(x.clone()) };
+    let scale = 1.0 / (1.0 - d.p);
+    let mask: Vec<f32> = (0..x.elem_count()).map(|_| if d.rng.random::<f32>() < d.p { 0.0 } else { scale }).collect();
+    x * Tensor::from_vec(mask, x.shape(), x.device())?
 }
 
 impl Attention {
@@ -87,10 +126,10 @@ struct Layer {
 }
 
 impl Layer {
-    fn forward(&self, x: &Tensor, bias: &Tensor) -> Result<Tensor> {
-        let h = (x + self.attn.forward(&self.attn_norm.forward(x)?, bias)?)?;
+    fn forward(&self, x: &Tensor, bias: &Tensor, d: &mut Option<DropoutRng<'_>>) -> Result<Tensor> {
+        let h = (x + dropout(&self.attn.forward(&self.attn_norm.forward(x)?, bias)?, d)?)?;
         let f = self.down.forward(&self.up.forward(&self.ffn_norm.forward(&h)?)?.gelu_erf()?)?;
-        h + f
+        h + dropout(&f, d)?
     }
 }
 
@@ -112,7 +151,7 @@ impl Student {
     /// Builds the network from `vb` (fresh variables for training, or a checkpoint).
     pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Student> {
         let d = cfg.hidden;
-        let ln = |size, vb: VarBuilder| layer_norm(size, cfg.layer_norm_eps, vb);
+        let ln = |size, vb: VarBuilder| LayerNorm::load(size, cfg.layer_norm_eps, vb);
         let e = vb.pp("embeddings");
         let layers = (0..cfg.layers)
             .map(|i| {
@@ -144,8 +183,13 @@ impl Student {
         })
     }
 
-    /// Logits `[B, labels]` (before temperature).
+    /// Logits `[B, labels]` (before temperature), for inference.
     pub fn forward(&self, batch: &Batch) -> Result<Tensor> {
+        self.forward_t(batch, None)
+    }
+
+    /// Logits, with seeded dropout when training.
+    pub fn forward_t(&self, batch: &Batch, mut d: Option<DropoutRng<'_>>) -> Result<Tensor> {
         let cfg = &self.config;
         let dev = batch.ids.device();
         let (b, l) = batch.ids.dims2()?;
@@ -161,17 +205,21 @@ impl Student {
         let a_type = self.types.forward(&Tensor::new(a_types.as_slice(), dev)?)?; // [A, d]
         let acoustic = self.acoustic.forward(&batch.acoustic)?.broadcast_add(&a_type)?; // [B,A,d]
         let x = Tensor::cat(&[&lex, &timing, &acoustic], 1)?;
-        let mut x = self.embed_norm.forward(&x)?;
+        let mut x = dropout(&self.embed_norm.forward(&x)?, &mut d)?;
         let ones = Tensor::ones((b, 1), DType::F32, dev)?;
         let a_mask = batch.acoustic_mask.unsqueeze(1)?.repeat((1, cfg.acoustic_tokens))?;
         let mask = Tensor::cat(&[&batch.lex_mask, &ones, &a_mask], 1)?; // [B, S]
-                                                                        // additive bias on the keys: 0 where attended, -1e9 where masked
+        let keep = mask.clone();
+        // additive bias on the keys: 0 where attended, -1e9 where masked
         let bias = ((mask - 1.0)? * 1e9)?.unsqueeze(1)?.unsqueeze(1)?; // [B,1,1,S]
         for layer in &self.layers {
-            x = layer.forward(&x, &bias)?;
+            x = layer.forward(&x, &bias, &mut d)?;
         }
-        let cls = x.narrow(1, 0, 1)?.squeeze(1)?;
-        self.classifier.forward(&self.final_norm.forward(&cls)?)
+        // masked mean over the attended positions
+        let x = self.final_norm.forward(&x)?;
+        let m = keep.unsqueeze(2)?; // [B, S, 1]
+        let pooled = x.broadcast_mul(&m)?.sum(1)?.broadcast_div(&m.sum(1)?)?;
+        self.classifier.forward(&pooled)
     }
 
     /// Calibrated probabilities `[B, labels]`.
@@ -187,9 +235,9 @@ pub fn make_batch(examples: &[&super::inputs::ModelInput], cfg: &ModelConfig, pa
     let mut ids = vec![pad; b * l];
     let mut types = vec![0u32; b * l];
     let mut mask = vec![0f32; b * l];
-    let mut timing = Vec::with_capacity(b * cfg.timing_dim);
-    let mut acoustic = Vec::with_capacity(b * cfg.acoustic_tokens * cfg.acoustic_dim);
-    let mut a_mask = Vec::with_capacity(b);
+    let mut timing: Vec<f32> = Vec::with_capacity(b * cfg.timing_dim);
+    let mut acoustic: Vec<f32> = Vec::with_capacity(b * cfg.acoustic_tokens * cfg.acoustic_dim);
+    let mut a_mask: Vec<f32> = Vec::with_capacity(b);
     for (i, e) in examples.iter().enumerate() {
         for (j, (&id, &t)) in e.ids.iter().zip(&e.type_ids).enumerate() {
             ids[i * l + j] = id;

@@ -1,0 +1,694 @@
+//! `bargein train`: distilling the student from the teacher-labelled corpus.
+//!
+//! AdamW with linear warm-up and linear decay; the loss mixes distillation against `soft_label`
+//! (cross-entropy to the vote distribution) with class-weighted cross-entropy on `label`; the
+//! acoustic tokens are dropped at random so one model serves text-only and audio hosts; early
+//! stopping on dev macro-F1; weights initialised from a seeded generator, batches shuffled by
+//! it, so the same seed gives the same model on the same machine. At the end the temperature is
+//! fitted on dev (NLL) and the model directory is written atomically.
+
+pub mod vocab;
+
+use crate::classify::student::{
+    make_batch, model_input, ModelConfig, ModelInput, Student, StudentConfig, FORMAT_VERSION,
+};
+use crate::classify::{Input, Intent};
+use crate::data::{atomic_write, read_cases, Case};
+use crate::eval::Tally;
+use crate::features::lexical::{LexicalConfig, LexicalEncoder};
+use crate::features::summary::AcousticSummary;
+use crate::features::text::robot_words;
+use candle_core::{DType, Device, Tensor, D};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Why training failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("{path}: {reason}")]
+    Config { path: PathBuf, reason: String },
+    #[error(transparent)]
+    Data(#[from] crate::data::DataError),
+    #[error("{0}")]
+    Other(String),
+    #[error("model: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+/// `training/NAME.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub name: String,
+    pub seed: u64,
+    pub train: PathBuf,
+    pub dev: PathBuf,
+    /// `rendered.jsonl` manifests (from `bargein render`) with audio for train and dev cases.
+    #[serde(default)]
+    pub audio: Vec<PathBuf>,
+    /// Base tokenizer folder; its vocabulary is pruned to what the training data uses.
+    pub tokenizer: PathBuf,
+    #[serde(default = "yes")]
+    pub prune_vocab: bool,
+    pub hidden: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub ffn: usize,
+    #[serde(default)]
+    pub lexical: LexicalConfig,
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup_frac: f64,
+    pub weight_decay: f64,
+    /// Weight of the distillation term (the rest is the hard-label cross-entropy).
+    pub distill_weight: f64,
+    pub class_weighting: bool,
+    pub patience: usize,
+    /// Probability of dropping the acoustic tokens of an example that has them.
+    pub audio_dropout: f64,
+    /// Evaluation sets reported in metrics.json and the card (skipped when absent).
+    #[serde(default)]
+    pub report: Vec<PathBuf>,
+    #[serde(default = "default_fallback")]
+    pub fallback_below: f64,
+    /// A pretrained encoder's `model.safetensors` (e.g. all-MiniLM-L6-v2) whose word embeddings
+    /// initialise the token embeddings, projected to `hidden` by a fixed seeded random projection.
+    #[serde(default)]
+    pub init_embeddings: Option<PathBuf>,
+    /// Dropout on the embeddings and after attention and feed-forward, during training.
+    #[serde(default)]
+    pub dropout: f32,
+}
+
+fn yes() -> bool {
+    true
+}
+fn default_fallback() -> f64 {
+    0.6
+}
+
+impl TrainConfig {
+    pub fn load(path: &Path) -> Result<TrainConfig, TrainError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| TrainError::Config { path: path.into(), reason: e.to_string() })?;
+        toml::from_str(&text).map_err(|e| TrainError::Config { path: path.into(), reason: e.to_string() })
+    }
+}
+
+/// One epoch's figures.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct EpochLog {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub dev_macro_f1: f64,
+    pub dev_accuracy: f64,
+    pub seconds: f64,
+}
+
+/// What `train` returns and writes to `metrics.json` (with the evaluation reports added by the
+/// caller).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainReport {
+    pub name: String,
+    pub best_epoch: usize,
+    pub epochs: Vec<EpochLog>,
+    pub temperature: f64,
+    pub dev_nll_before: f64,
+    pub dev_nll_after: f64,
+    pub dev_ece_before: f64,
+    pub dev_ece_after: f64,
+    pub parameters: usize,
+    pub vocab_size: usize,
+    pub train_examples: usize,
+    pub train_with_audio: usize,
+    pub seconds: f64,
+    /// Calibrated probabilities of the first dev cases (text only), computed in memory before
+    /// saving: a saved and reloaded model must give the same.
+    pub dev_sample_probs: Vec<[f32; 4]>,
+}
+
+/// Acoustic summaries by case id, from render manifests.
+pub fn load_audio(manifests: &[PathBuf]) -> Result<HashMap<String, AcousticSummary>, TrainError> {
+    let mut jobs: Vec<(String, PathBuf)> = Vec::new();
+    for m in manifests {
+        if !m.is_file() {
+            continue;
+        }
+        let dir = m.parent().unwrap_or(Path::new("."));
+        for c in read_cases(m)? {
+            if let Some(a) = &c.audio {
+                jobs.push((c.id.clone(), dir.join(a)));
+            }
+        }
+    }
+    let results: Vec<Option<(String, AcousticSummary)>> = std::thread::scope(|s| {
+        let half = jobs.len().div_ceil(2).max(1);
+        let handles: Vec<_> = jobs
+            .chunks(half)
+            .map(|chunk| {
+                s.spawn(move || {
+                    chunk
+                        .iter()
+                        .map(|(id, p)| {
+                            let a = crate::features::audio::read_wav(p).ok()?;
+                            let x = crate::features::audio::resample_to_16k(&a.samples, a.rate).ok()?;
+                            let ai = crate::pipeline::audio_input(&x, &Default::default(), None)?;
+                            Some((id.clone(), ai.summary))
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().expect("audio worker")).collect()
+    });
+    Ok(results.into_iter().flatten().collect())
+}
+
+/// The model input of a case (text only, or with its acoustic summary).
+pub fn case_input(
+    enc: &LexicalEncoder,
+    case: &Case,
+    acoustic: Option<&AcousticSummary>,
+) -> Result<ModelInput, TrainError> {
+    let words = robot_words(&case.robot_text);
+    let said = case.said().min(words.len());
+    let input = Input {
+        context: &case.context,
+        history: &case.history,
+        said: &words[..said],
+        unsaid: &words[said..],
+        user_text: &case.user_text,
+        elapsed_s: case.elapsed_s,
+        remaining_s: case.remaining(),
+        acoustic,
+    };
+    model_input(enc, &input).map_err(|e| TrainError::Other(format!("{}: {e}", case.id)))
+}
+
+fn soft_target(c: &Case) -> [f32; 4] {
+    c.soft_label.unwrap_or_else(|| {
+        let mut p = [0.0; 4];
+        p[c.label.expect("training cases are labelled").index()] = 1.0;
+        p
+    })
+}
+
+/// Seeded initialisation, as PyTorch's defaults: embeddings N(0, 1), linear weights and biases
+/// U(-1/sqrt(fan_in), 1/sqrt(fan_in)), layer-norm scales 1 and shifts 0.
+pub fn init_weights(varmap: &VarMap, seed: u64) -> Result<(), TrainError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let var = &data[name];
+        let shape = var.shape().clone();
+        let n = shape.elem_count();
+        let dims = shape.dims().to_vec();
+        let values: Vec<f32> = if name.contains("norm") {
+            vec![if name.ends_with("weight") { 1.0 } else { 0.0 }; n]
+        } else if name.starts_with("embeddings.") && !name.contains("timing") && !name.contains("acoustic") {
+            (0..n)
+                .map(|_| {
+                    // Box-Muller
+                    let u1: f32 = rng.random_range(f32::EPSILON..1.0);
+                    let u2: f32 = rng.random();
+                    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f32::consts::PI * u2).cos()
+                })
+                .collect()
+        } else {
+            // linear: weight [out, in], bias [out]; the bound uses fan_in of the layer
+            let fan_in = if name.ends_with("weight") { dims[dims.len() - 1] } else { fan_in_of(&data, name) };
+            let bound = 1.0 / (fan_in.max(1) as f32).sqrt();
+            (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+        };
+        var.set(&Tensor::from_vec(values, shape, var.device())?)?;
+    }
+    Ok(())
+}
+
+/// Token embeddings from a pretrained encoder's word embeddings (rows of the kept vocabulary),
+/// projected to `hidden` with a seeded Gaussian matrix and scaled to unit variance.
+pub fn init_from_pretrained(
+    varmap: &VarMap,
+    path: &Path,
+    kept: &[u32],
+    hidden: usize,
+    seed: u64,
+) -> Result<(), TrainError> {
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| TrainError::Config { path: path.into(), reason: e.to_string() })?;
+    let emb =
+        tensors.iter().find(|(k, _)| k.ends_with("word_embeddings.weight")).map(|(_, t)| t.clone()).ok_or_else(
+            || TrainError::Config { path: path.into(), reason: "no word_embeddings.weight tensor".into() },
+        )?;
+    let (_, width) = emb.dims2()?;
+    let idx = Tensor::new(kept, &Device::Cpu)?;
+    let rows = emb.to_dtype(DType::F32)?.index_select(&idx, 0)?; // [V, width]
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe11b);
+    let proj: Vec<f32> = (0..width * hidden)
+        .map(|_| {
+            let u1: f32 = rng.random_range(f32::EPSILON..1.0);
+            let u2: f32 = rng.random();
+            (-2.0 * u1.ln()).sqrt() * (2.0 * std::f32::consts::PI * u2).cos()
+        })
+        .collect();
+    let proj = Tensor::from_vec(proj, (width, hidden), &Device::Cpu)?;
+    let projected = rows.matmul(&proj)?;
+    let centred = projected.broadcast_sub(&projected.mean_keepdim(0)?)?;
+    let std = centred.sqr()?.mean_all()?.sqrt()?.to_scalar::<f32>()?;
+    let scaled = (centred / std.max(1e-6) as f64)?;
+    let data = varmap.data().lock().expect("varmap lock");
+    data["embeddings.tokens.weight"].set(&scaled)?;
+    Ok(())
+}
+
+fn fan_in_of(data: &HashMap<String, candle_core::Var>, bias_name: &str) -> usize {
+    let w = bias_name.trim_end_matches("bias").to_string() + "weight";
+    data.get(&w).map_or(1, |v| *v.shape().dims().last().unwrap_or(&1))
+}
+
+/// Predicted probabilities (softmax of logits / t) for `inputs`, in batches.
+fn predict(model: &Student, inputs: &[&ModelInput], pad: u32, t: f64) -> Result<Vec<[f32; 4]>, TrainError> {
+    let mut out = Vec::with_capacity(inputs.len());
+    for chunk in inputs.chunks(256) {
+        let batch = make_batch(chunk, &model.config, pad, &Device::Cpu)?;
+        let logits = (model.forward(&batch)? / t)?;
+        let p = candle_nn::ops::softmax(&logits, D::Minus1)?.to_vec2::<f32>()?;
+        out.extend(p.into_iter().map(|r| [r[0], r[1], r[2], r[3]]));
+    }
+    Ok(out)
+}
+
+fn logits_of(model: &Student, inputs: &[&ModelInput], pad: u32) -> Result<Vec<[f32; 4]>, TrainError> {
+    let mut out = Vec::with_capacity(inputs.len());
+    for chunk in inputs.chunks(256) {
+        let batch = make_batch(chunk, &model.config, pad, &Device::Cpu)?;
+        out.extend(model.forward(&batch)?.to_vec2::<f32>()?.into_iter().map(|r| [r[0], r[1], r[2], r[3]]));
+    }
+    Ok(out)
+}
+
+fn scores(probs: &[[f32; 4]], labels: &[Intent]) -> (f64, f64) {
+    let mut t = Tally::default();
+    for (p, l) in probs.iter().zip(labels) {
+        t.add(*l, crate::classify::Probs(*p).top().0);
+    }
+    (t.macro_f1(), t.accuracy())
+}
+
+fn softmax_t(l: &[f32; 4], t: f64) -> [f64; 4] {
+    let m = l.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+    let e = l.map(|x| ((x as f64 - m) / t).exp());
+    let s: f64 = e.iter().sum();
+    e.map(|x| x / s)
+}
+
+/// Mean negative log-likelihood of the labels at temperature `t`.
+pub fn nll(logits: &[[f32; 4]], labels: &[Intent], t: f64) -> f64 {
+    logits.iter().zip(labels).map(|(l, y)| -softmax_t(l, t)[y.index()].max(1e-12).ln()).sum::<f64>()
+        / logits.len().max(1) as f64
+}
+
+/// Expected calibration error over 10 confidence bins.
+pub fn ece(logits: &[[f32; 4]], labels: &[Intent], t: f64) -> f64 {
+    let mut bins = [(0.0f64, 0.0f64, 0usize); 10];
+    for (l, y) in logits.iter().zip(labels) {
+        let p = softmax_t(l, t);
+        let (k, conf) = p.iter().enumerate().fold((0, 0.0), |b, (i, &v)| if v > b.1 { (i, v) } else { b });
+        let bin = ((conf * 10.0) as usize).min(9);
+        bins[bin].0 += conf;
+        bins[bin].1 += (k == y.index()) as u8 as f64;
+        bins[bin].2 += 1;
+    }
+    let n = logits.len().max(1) as f64;
+    bins.iter().map(|(c, a, k)| if *k == 0 { 0.0 } else { (*k as f64 / n) * ((c - a) / *k as f64).abs() }).sum()
+}
+
+/// Trains a student as `cfg` says and writes the model directory `out`. `progress` gets one call
+/// per step (step, total steps, running loss) and one per epoch.
+pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) -> Result<TrainReport, TrainError> {
+    let started = std::time::Instant::now();
+    let train_cases = read_cases(&cfg.train)?;
+    let dev_cases = read_cases(&cfg.dev)?;
+    for c in train_cases.iter().chain(&dev_cases) {
+        if c.label.is_none() {
+            return Err(TrainError::Other(format!("case {} has no label", c.id)));
+        }
+    }
+    // vocabulary
+    let base_path = cfg.tokenizer.join("tokenizer.json");
+    let base_json = std::fs::read_to_string(&base_path)
+        .map_err(|e| TrainError::Config { path: base_path.clone(), reason: e.to_string() })?;
+    let (tok_json, kept_ids) = if cfg.prune_vocab {
+        let mut texts: Vec<String> = Vec::new();
+        for c in &train_cases {
+            texts.push(c.robot_text.clone());
+            texts.push(c.user_text.clone());
+        }
+        vocab::prune(&base_json, &texts).map_err(TrainError::Other)?
+    } else {
+        let n = <tokenizers::Tokenizer as std::str::FromStr>::from_str(&base_json)
+            .map_err(|e| TrainError::Other(e.to_string()))?
+            .get_vocab_size(true);
+        (base_json, (0..n as u32).collect())
+    };
+    let mut tokenizer = <tokenizers::Tokenizer as std::str::FromStr>::from_str(&tok_json)
+        .map_err(|e| TrainError::Other(e.to_string()))?;
+    tokenizer.with_padding(None);
+    tokenizer.with_truncation(None).map_err(|e| TrainError::Other(e.to_string()))?;
+    let vocab_size = tokenizer.get_vocab_size(true);
+    let enc = LexicalEncoder::new(tokenizer, cfg.lexical.clone()).map_err(|e| TrainError::Other(e.to_string()))?;
+    // inputs
+    let audio = load_audio(&cfg.audio)?;
+    let mut train_text = Vec::with_capacity(train_cases.len());
+    let mut train_audio: Vec<Option<ModelInput>> = Vec::with_capacity(train_cases.len());
+    for c in &train_cases {
+        train_text.push(case_input(&enc, c, None)?);
+        train_audio.push(match audio.get(&c.id) {
+            Some(a) => Some(case_input(&enc, c, Some(a))?),
+            None => None,
+        });
+    }
+    let dev_text: Vec<ModelInput> = dev_cases.iter().map(|c| case_input(&enc, c, None)).collect::<Result<_, _>>()?;
+    let dev_audio: Vec<ModelInput> = dev_cases
+        .iter()
+        .zip(&dev_text)
+        .map(|(c, t)| match audio.get(&c.id) {
+            Some(a) => case_input(&enc, c, Some(a)),
+            None => Ok(t.clone()),
+        })
+        .collect::<Result<_, _>>()?;
+    let dev_labels: Vec<Intent> = dev_cases.iter().map(|c| c.label.unwrap()).collect();
+    let with_audio = train_audio.iter().filter(|a| a.is_some()).count();
+    // model
+    let mcfg = ModelConfig {
+        vocab_size,
+        hidden: cfg.hidden,
+        layers: cfg.layers,
+        heads: cfg.heads,
+        ffn: cfg.ffn,
+        max_tokens: cfg.lexical.max_len,
+        acoustic_tokens: crate::features::summary::N_TOKENS,
+        acoustic_dim: crate::features::summary::TOKEN_DIM,
+        timing_dim: crate::features::timing::N_TIMING,
+        layer_norm_eps: 1e-5,
+        labels: 4,
+    };
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let model = Student::load(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &mcfg)?;
+    init_weights(&varmap, cfg.seed)?;
+    if let Some(path) = &cfg.init_embeddings {
+        init_from_pretrained(&varmap, path, &kept_ids, cfg.hidden, cfg.seed)?;
+    }
+    let parameters: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+    let mut opt = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: cfg.weight_decay, ..Default::default() },
+    )?;
+    // class weights: inverse frequency, mean 1
+    let mut freq = [0f64; 4];
+    for c in &train_cases {
+        freq[c.label.unwrap().index()] += 1.0;
+    }
+    let weights: [f32; 4] = if cfg.class_weighting {
+        let inv = freq.map(|f| if f > 0.0 { 1.0 / f } else { 0.0 });
+        let mean = inv.iter().sum::<f64>() / 4.0;
+        inv.map(|w| (w / mean) as f32)
+    } else {
+        [1.0; 4]
+    };
+    let class_w = Tensor::new(&weights, &dev)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed);
+    let mut drop_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xd409);
+    let steps_per_epoch = train_cases.len().div_ceil(cfg.batch_size.max(1));
+    let total = steps_per_epoch * cfg.epochs.max(1);
+    let warmup = ((total as f64) * cfg.warmup_frac).round().max(1.0) as usize;
+    let mut step = 0usize;
+    let mut logs = Vec::new();
+    // (dev score, epoch, weights)
+    let mut best: Option<(f64, usize, Snapshot)> = None;
+    let mut since_best = 0;
+    for epoch in 1..=cfg.epochs {
+        let t0 = std::time::Instant::now();
+        let mut order: Vec<usize> = (0..train_cases.len()).collect();
+        for i in (1..order.len()).rev() {
+            order.swap(i, rng.random_range(0..=i));
+        }
+        let mut loss_sum = 0.0;
+        for chunk in order.chunks(cfg.batch_size.max(1)) {
+            let lr = if step < warmup {
+                cfg.lr * (step + 1) as f64 / warmup as f64
+            } else {
+                cfg.lr * (1.0 - (step - warmup) as f64 / (total - warmup).max(1) as f64).max(0.02)
+            };
+            opt.set_learning_rate(lr);
+            let examples: Vec<&ModelInput> = chunk
+                .iter()
+                .map(|&i| match &train_audio[i] {
+                    Some(a) if rng.random::<f64>() >= cfg.audio_dropout => a,
+                    _ => &train_text[i],
+                })
+                .collect();
+            let batch = make_batch(&examples, &mcfg, enc.pad, &dev)?;
+            let logits = model.forward_t(
+                &batch,
+                Some(crate::classify::student::model::DropoutRng { p: cfg.dropout, rng: &mut drop_rng }),
+            )?;
+            let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+            let soft: Vec<f32> = chunk.iter().flat_map(|&i| soft_target(&train_cases[i])).collect();
+            let soft = Tensor::from_vec(soft, (chunk.len(), 4), &dev)?;
+            let hard: Vec<f32> = chunk
+                .iter()
+                .flat_map(|&i| {
+                    let mut o = [0f32; 4];
+                    o[train_cases[i].label.unwrap().index()] = 1.0;
+                    o
+                })
+                .collect();
+            let hard = Tensor::from_vec(hard, (chunk.len(), 4), &dev)?.broadcast_mul(&class_w)?;
+            let distill = (soft * &logp)?.sum(1)?.mean(0)?.neg()?;
+            let ce = ((hard.clone() * &logp)?.sum_all()? / hard.sum_all()?)?.neg()?;
+            let loss = ((distill * cfg.distill_weight)? + (ce * (1.0 - cfg.distill_weight))?)?;
+            opt.backward_step(&loss)?;
+            let l = loss.to_scalar::<f32>()? as f64;
+            loss_sum += l;
+            step += 1;
+            progress(Progress::Step { step, total, loss: l });
+        }
+        let dev_refs: Vec<&ModelInput> = dev_text.iter().collect();
+        let dev_audio_refs: Vec<&ModelInput> = dev_audio.iter().collect();
+        let (f1_text, acc_text) = scores(&predict(&model, &dev_refs, enc.pad, 1.0)?, &dev_labels);
+        let (f1_audio, acc_audio) = scores(&predict(&model, &dev_audio_refs, enc.pad, 1.0)?, &dev_labels);
+        // one model serves both hosts: select on the mean of text-only and text+audio
+        let f1 = (f1_text + f1_audio) / 2.0;
+        let log = EpochLog {
+            epoch,
+            train_loss: loss_sum / steps_per_epoch as f64,
+            dev_macro_f1: f1,
+            dev_accuracy: (acc_text + acc_audio) / 2.0,
+            seconds: t0.elapsed().as_secs_f64(),
+        };
+        progress(Progress::Epoch(log.clone()));
+        logs.push(log);
+        if best.as_ref().is_none_or(|(b, _, _)| f1 > *b) {
+            let snapshot = varmap
+                .data()
+                .lock()
+                .expect("varmap")
+                .iter()
+                .map(|(k, v)| Ok((k.clone(), v.as_tensor().copy()?)))
+                .collect::<Result<Vec<_>, candle_core::Error>>()?;
+            best = Some((f1, epoch, snapshot));
+            since_best = 0;
+        } else {
+            since_best += 1;
+            if since_best >= cfg.patience {
+                break;
+            }
+        }
+    }
+    let (_, best_epoch, snapshot) = best.ok_or_else(|| TrainError::Other("no epoch ran".into()))?;
+    {
+        let data = varmap.data().lock().expect("varmap");
+        for (k, t) in &snapshot {
+            data[k].set(t)?;
+        }
+    }
+    // temperature on dev (text-only and audio inputs together)
+    let dev_all: Vec<&ModelInput> = dev_text.iter().chain(dev_audio.iter()).collect();
+    let dev_all_labels: Vec<Intent> = dev_labels.iter().chain(dev_labels.iter()).copied().collect();
+    let logits = logits_of(&model, &dev_all, enc.pad)?;
+    let (mut best_t, mut best_nll) = (1.0, nll(&logits, &dev_all_labels, 1.0));
+    let mut t = 0.5;
+    while t <= 5.0 + 1e-9 {
+        let v = nll(&logits, &dev_all_labels, t);
+        if v < best_nll {
+            best_nll = v;
+            best_t = t;
+        }
+        t += 0.05;
+    }
+    let sample: Vec<&ModelInput> = dev_text.iter().take(8).collect();
+    let dev_sample_probs = predict(&model, &sample, enc.pad, (best_t * 100.0).round() / 100.0)?;
+    let report = TrainReport {
+        dev_sample_probs,
+        name: cfg.name.clone(),
+        best_epoch,
+        epochs: logs,
+        temperature: (best_t * 100.0).round() / 100.0,
+        dev_nll_before: nll(&logits, &dev_all_labels, 1.0),
+        dev_nll_after: best_nll,
+        dev_ece_before: ece(&logits, &dev_all_labels, 1.0),
+        dev_ece_after: ece(&logits, &dev_all_labels, best_t),
+        parameters,
+        vocab_size,
+        train_examples: train_cases.len(),
+        train_with_audio: with_audio,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    // the model directory
+    std::fs::create_dir_all(out).map_err(|e| TrainError::Other(format!("{}: {e}", out.display())))?;
+    let scfg = StudentConfig {
+        format_version: FORMAT_VERSION,
+        model_type: "bargein-student".into(),
+        model: mcfg,
+        lexical: cfg.lexical.clone(),
+        temperature: report.temperature,
+        fallback_below: cfg.fallback_below,
+        labels: Intent::ALL.iter().map(|i| i.as_str().to_string()).collect(),
+        features: Default::default(),
+    };
+    let tmp = out.join(".model.safetensors.tmp");
+    varmap.save(&tmp)?;
+    std::fs::rename(&tmp, out.join("model.safetensors")).map_err(|e| TrainError::Other(e.to_string()))?;
+    atomic_write(out.join("config.json"), serde_json::to_string_pretty(&scfg).expect("config serialises").as_bytes())?;
+    atomic_write(out.join("tokenizer.json"), tok_json.as_bytes())?;
+    Ok(report)
+}
+
+/// A copy of every variable, by name.
+type Snapshot = Vec<(String, Tensor)>;
+
+/// Training progress.
+#[derive(Debug, Clone)]
+pub enum Progress {
+    Step { step: usize, total: usize, loss: f64 },
+    Epoch(EpochLog),
+}
+
+/// The model card (`README.md` of a model directory) from its training report and evaluations.
+pub fn model_card(
+    cfg: &TrainConfig,
+    report: &TrainReport,
+    evals: &serde_json::Map<String, serde_json::Value>,
+) -> String {
+    let mut s = String::new();
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    s.push_str(&format!("# bargein student: {}\n\n", report.name));
+    s.push_str(
+        "Classifies why a user talks over a speaking robot (cooperative-agreement, cooperative-assistance, \
+         cooperative-clarification, disruptive) from what the robot had said, what it was about to say, what the user \
+         said, the timing, and (when there is audio) four acoustic tokens of the user's speech. It replaces the \
+         paper's GPT-4o-mini call; the handling policy stays the paper's.\n\n",
+    );
+    s.push_str("## Model\n\n");
+    s.push_str(&format!(
+        "Pre-norm transformer encoder in candle: hidden {}, {} layers, {} heads, FFN {}, {} parameters; vocabulary {} \
+         WordPiece tokens (the all-MiniLM-L6-v2 uncased vocabulary pruned to the pieces the training data uses, plus \
+         every ASCII character piece); at most {} word tokens (`[CLS] user [SEP] said tail [SEP] unsaid head [SEP]`), \
+         one timing token, four acoustic tokens (masked without audio). Trained from scratch (seeded initialisation). \
+         Probabilities are calibrated with temperature {:.2} fitted on dev.\n\n",
+        cfg.hidden,
+        cfg.layers,
+        cfg.heads,
+        cfg.ffn,
+        report.parameters,
+        report.vocab_size,
+        cfg.lexical.max_len,
+        report.temperature
+    ));
+    s.push_str("## Data and teachers\n\n");
+    s.push_str(&format!(
+        "`{}` ({} cases, {} with rendered audio) and `{}` for model selection: the project's corpus (see \
+         `data/README.md`), written by seven independent LLM writers and labelled by two independent LLM teacher passes \
+         with the prompt `prompts/classify.md`; the targets are the vote distributions (`soft_label`, distillation \
+         weight {}) and the majority labels (class-weighted cross-entropy). Audio: espeak-ng renders with robot \
+         crosstalk and noise; acoustic tokens dropped at random (p = {}) so one model serves text-only and audio \
+         hosts. The test settings never appear in training.\n\n",
+        cfg.train.display(),
+        report.train_examples,
+        report.train_with_audio,
+        cfg.dev.display(),
+        cfg.distill_weight,
+        cfg.audio_dropout
+    ));
+    s.push_str("## Training\n\n");
+    s.push_str(&format!(
+        "`bargein train --config training/{}.toml`: AdamW (lr {}, weight decay {}, {:.0}% linear warm-up then linear \
+         decay), batch {}, early stopping on dev macro-F1 (mean of text-only and text+audio, patience {}), seed {}. \
+         Best epoch {} of {}; {:.0} s on this machine (2 cores).\n\n",
+        report.name,
+        cfg.lr,
+        cfg.weight_decay,
+        cfg.warmup_frac * 100.0,
+        cfg.batch_size,
+        cfg.patience,
+        cfg.seed,
+        report.best_epoch,
+        report.epochs.len(),
+        report.seconds
+    ));
+    s.push_str("| epoch | train loss | dev macro-F1 | dev accuracy |\n|---|---|---|---|\n");
+    for e in &report.epochs {
+        s.push_str(&format!("| {} | {:.4} | {:.4} | {:.4} |\n", e.epoch, e.train_loss, e.dev_macro_f1, e.dev_accuracy));
+    }
+    s.push_str(&format!(
+        "\nCalibration on dev (text-only and text+audio inputs together): NLL {:.4} -> {:.4}, ECE {:.4} -> {:.4} \
+         (10 bins).\n\n",
+        report.dev_nll_before, report.dev_nll_after, report.dev_ece_before, report.dev_ece_after
+    ));
+    s.push_str("## Evaluation\n\n");
+    s.push_str(
+        "| set | input | n | accuracy | macro-F1 | policy success | stop precision | stop recall |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for (name, e) in evals {
+        for kind in ["text", "text_audio"] {
+            let r = &e[kind];
+            if r.is_null() {
+                continue;
+            }
+            s.push_str(&format!(
+                "| `{name}` | {} | {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |\n",
+                if kind == "text" { "text" } else { "text + audio" },
+                r["n"],
+                f(r, "accuracy"),
+                f(r, "macro_f1"),
+                f(&r["policy_success"], "model"),
+                f(&r["stop_detection"], "precision"),
+                f(&r["stop_detection"], "recall")
+            ));
+        }
+    }
+    s.push_str("\nPer setting (text only):\n\n| set | setting | n | macro-F1 |\n|---|---|---|---|\n");
+    for (name, e) in evals {
+        if let Some(ps) = e["text"]["per_setting"].as_object() {
+            for (setting, v) in ps {
+                s.push_str(&format!("| `{name}` | {setting} | {} | {:.4} |\n", v["n"], f(v, "macro_f1")));
+            }
+        }
+    }
+    s.push_str(
+        "\n## Limits\n\n- Trained on written, LLM-labelled interruptions and synthetic (espeak-ng) audio; real \
+         speech, real ASR errors and real meetings differ (see the MRDA figures in the project notes).\n- English \
+         only; the vocabulary covers the training settings, other words fall back to sub-word pieces.\n- The corpus is \
+         balanced across the four intents; deployment priors are far from it (the paper's study: 76% disruptive).\n",
+    );
+    s
+}
