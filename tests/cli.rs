@@ -232,7 +232,7 @@ fn eval_json_on_fixture() {
 /// Actions of a replayed script, one word each ("resume_from:12", "speak:wrap-up"), with the
 /// strategies decided ("|continue").
 fn action_sequence(script: &str) -> Vec<String> {
-    let out = run(&["simulate", script, "--json"]);
+    let out = run(&["simulate", script, "--json", "--classifier", "rules"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8(out.stdout)
         .unwrap()
@@ -297,10 +297,36 @@ fn simulate_cooking_coach_exact_actions() {
 
 #[test]
 fn simulate_readable_timeline() {
-    let out = run(&["simulate", "data/sessions/desert-survival.json"]);
+    let out = run(&["simulate", "data/sessions/desert-survival.json", "--classifier", "rules"]);
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(text.contains("speak (WrapUp): \"Let me finish my thought."), "{text}");
     assert!(text.contains("DETECT    wakeword \"luna\""));
+}
+
+#[test]
+fn simulate_with_the_shipped_student_decides_every_interruption() {
+    for script in ["data/sessions/desert-survival.json", "data/sessions/cooking-coach.json"] {
+        let out = run(&["simulate", script, "--json"]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let lines: Vec<Value> =
+            String::from_utf8(out.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        let overlaps = lines.iter().filter(|v| v["detected"] == "overlap").count();
+        let decided: Vec<&Value> = lines.iter().filter(|v| v["type"] == "decided").collect();
+        assert_eq!(decided.len(), overlaps, "{script}: one decision per overlap");
+        assert!(decided.iter().any(|d| d["decided_by"] == "student"), "{script}");
+        // the rules still decide wakewords and the finish-up window
+        assert!(decided.iter().any(|d| d["decided_by"] == "rule"), "{script}");
+    }
+}
+
+#[test]
+fn classify_with_the_shipped_student() {
+    let v = stdout_json(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.3", "--user-text", "okay", "--json"]));
+    assert_eq!(v["decided_by"], "student");
+    let sum: f64 = v["probs"].as_object().unwrap().values().map(|p| p.as_f64().unwrap()).sum();
+    assert!((sum - 1.0).abs() < 1e-4);
+    let missing = run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.3", "--user-text", "okay", "--model", "no/such/model"]);
+    assert_bad_input(&missing, "no/such/model/config.json");
 }
 
 fn assert_bad_input(out: &Output, names: &str) {

@@ -129,13 +129,13 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Bench { audio, data, tokenizer, iterations, json } => {
+        Command::Bench { audio, data, tokenizer, iterations, classifier: kind, model, json } => {
             let wav = std::fs::read(&audio).map_err(|e| bad(anyhow!("{}: {e}", audio.display())))?;
             let cases = read_cases(&data).map_err(bad)?;
             let queries: Vec<Query> = cases.iter().map(Query::from_case).collect();
             let tok = bargein::features::lexical::load_tokenizer(&tokenizer).map_err(bad)?;
             let encoder = bargein::features::lexical::LexicalEncoder::new(tok, Default::default()).map_err(bad)?;
-            let d = Decider::new(Box::new(RulesClassifier));
+            let d = Decider::new(classifier(kind, &model)?);
             let r = bargein::eval::bench::run(&d, &encoder, &queries, &wav, iterations)
                 .map_err(|e| bad(anyhow!("{}: {e}", audio.display())))?;
             if json {
@@ -158,9 +158,9 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Simulate { file, json, events } => {
+        Command::Simulate { file, json, events, classifier: kind, model } => {
             let script = Script::load(&file).map_err(bad)?;
-            let classifier: Box<dyn Classifier> = Box::new(RulesClassifier);
+            let classifier = classifier(kind, &model)?;
             let timeline = simulate(&script, classifier).map_err(bad)?;
             if !script.title.is_empty() && !json {
                 println!("# {}", script.title);

@@ -160,6 +160,11 @@ pub enum Command {
         tokenizer: String,
         #[arg(long, default_value_t = 300)]
         iterations: usize,
+        #[arg(long, value_enum, default_value_t = ClassifierKind::Student)]
+        classifier: ClassifierKind,
+        /// Student model directory.
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
         #[arg(long)]
         json: bool,
     },
@@ -173,6 +178,11 @@ pub enum Command {
         /// Print the robot's and user's events too, not only detections, decisions and actions.
         #[arg(long)]
         events: bool,
+        #[arg(long, value_enum, default_value_t = ClassifierKind::Student)]
+        classifier: ClassifierKind,
+        /// Student model directory.
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
     },
 }
 
