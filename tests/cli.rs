@@ -321,11 +321,22 @@ fn simulate_with_the_shipped_student_decides_every_interruption() {
 
 #[test]
 fn classify_with_the_shipped_student() {
-    let v = stdout_json(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.3", "--user-text", "okay", "--json"]));
+    let v =
+        stdout_json(&run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.3", "--user-text", "okay", "--json"]));
     assert_eq!(v["decided_by"], "student");
     let sum: f64 = v["probs"].as_object().unwrap().values().map(|p| p.as_f64().unwrap()).sum();
     assert!((sum - 1.0).abs() < 1e-4);
-    let missing = run(&["classify", "--robot-text", ROBOT, "--elapsed", "3.3", "--user-text", "okay", "--model", "no/such/model"]);
+    let missing = run(&[
+        "classify",
+        "--robot-text",
+        ROBOT,
+        "--elapsed",
+        "3.3",
+        "--user-text",
+        "okay",
+        "--model",
+        "no/such/model",
+    ]);
     assert_bad_input(&missing, "no/such/model/config.json");
 }
 

@@ -130,6 +130,10 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             Ok(())
         }
         Command::Bench { audio, data, tokenizer, iterations, classifier: kind, model, json } => {
+            // single thread, as the targets are stated; the pool reads this when it starts
+            if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+                std::env::set_var("RAYON_NUM_THREADS", "1");
+            }
             let wav = std::fs::read(&audio).map_err(|e| bad(anyhow!("{}: {e}", audio.display())))?;
             let cases = read_cases(&data).map_err(bad)?;
             let queries: Vec<Query> = cases.iter().map(Query::from_case).collect();
