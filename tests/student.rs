@@ -2,10 +2,10 @@
 //! bad model directories give errors that name the file, and the shipped default scores as its
 //! model card says.
 
-use bargein::classify::{Classifier, StudentClassifier};
+use bargein::classify::StudentClassifier;
 use bargein::data::{read_cases, write_cases};
 use bargein::eval::evaluate;
-use bargein::pipeline::Decider;
+use bargein::pipeline::{Decider, Query};
 use bargein::train::{train, TrainConfig};
 use std::path::{Path, PathBuf};
 
@@ -64,20 +64,16 @@ fn short_training_learns_and_reloads_identically() {
     // save -> load: the same probabilities as in memory
     let student = StudentClassifier::load(dir.join("model")).unwrap();
     let dev_cases = read_cases(dir.join("dev.jsonl")).unwrap();
+    // no wakewords: every case goes through the classifier
+    let no_wakewords = bargein::detect::DetectConfig {
+        robot_names: vec![],
+        stop_words: vec![],
+        asr_spellings: vec![],
+        ..Default::default()
+    };
+    let decider = Decider::with_config(Box::new(student), no_wakewords, Default::default());
     for (case, want) in dev_cases.iter().zip(&report.dev_sample_probs) {
-        let words: Vec<&str> = case.robot_text.split_whitespace().collect();
-        let said = case.said();
-        let input = bargein::classify::Input {
-            context: &case.context,
-            history: &case.history,
-            said: &words[..said],
-            unsaid: &words[said..],
-            user_text: &case.user_text,
-            elapsed_s: case.elapsed_s,
-            remaining_s: case.remaining(),
-            acoustic: None,
-        };
-        let got = student.classify(&input).unwrap().0;
+        let got = decider.decide_with_intent(&Query::from_case(case)).unwrap().probs.unwrap().0;
         for (g, w) in got.iter().zip(want) {
             assert!((g - w).abs() < 1e-6, "{}: {got:?} vs {want:?}", case.id);
         }

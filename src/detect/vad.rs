@@ -216,16 +216,7 @@ pub fn segments(frames: &[Frame], cfg: &VadConfig) -> Vec<VadEvent> {
 mod tests {
     use super::*;
     use crate::features::acoustic::frames;
-
-    fn noise(n: usize, amp: f32, seed: u64) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * amp
-            })
-            .collect()
-    }
+    use crate::features::acoustic::tests::noise;
 
     fn vowel(n: usize, f0: f32, amp: f32) -> Vec<f32> {
         (0..n)

@@ -300,7 +300,7 @@ pub fn frames(samples: &[f32]) -> Vec<Frame> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn tone(freq: f64, secs: f64, amp: f64) -> Vec<f32> {
@@ -309,8 +309,8 @@ mod tests {
             .collect()
     }
 
-    /// Deterministic white noise in [-amp, amp].
-    fn noise(n: usize, amp: f32, seed: u64) -> Vec<f32> {
+    /// Deterministic white noise in [-amp, amp] (shared by the tests of other stages).
+    pub(crate) fn noise(n: usize, amp: f32, seed: u64) -> Vec<f32> {
         let mut s = seed;
         (0..n)
             .map(|_| {
