@@ -114,6 +114,30 @@ fn short_training_learns_and_reloads_identically() {
 }
 
 #[test]
+fn fast_path_matches_the_candle_forward() {
+    let student = StudentClassifier::load(root().join("models/default")).unwrap();
+    let cases = read_cases(root().join("data/test.jsonl")).unwrap();
+    // an acoustic summary from a real fixture clip, for the audio inputs
+    let a = bargein::features::audio::read_wav(root().join("tests/fixtures/audio/fx-03.wav")).unwrap();
+    let x = bargein::features::audio::resample_to_16k(&a.samples, a.rate).unwrap();
+    let summary = bargein::pipeline::audio_input(&x, &Default::default(), None).unwrap().summary;
+    let mut worst = 0f32;
+    let mut n = 0;
+    for (i, c) in cases.iter().step_by(15).take(120).enumerate() {
+        let acoustic = (i % 2 == 1).then_some(&summary);
+        let mi = bargein::train::case_input(&student.encoder, c, acoustic).unwrap();
+        let reference = student.probs_batch(&[&mi]).unwrap()[0];
+        let fast = student.fast.probs(&mi, student.config.temperature);
+        for (r, f) in reference.iter().zip(&fast) {
+            worst = worst.max((r - f).abs());
+        }
+        n += 1;
+    }
+    assert!(n >= 100);
+    assert!(worst <= 1e-5, "fast path differs from candle by {worst}");
+}
+
+#[test]
 fn shipped_default_scores_as_its_model_card_says() {
     let dir = root().join("models/default");
     let metrics: serde_json::Value =

@@ -2,6 +2,7 @@
 //! (see [`model`]), loaded from a model directory (`config.json`, `model.safetensors`,
 //! `tokenizer.json`) and calibrated by a temperature fitted on dev.
 
+pub mod fast;
 pub mod inputs;
 pub mod model;
 
@@ -95,6 +96,8 @@ pub enum ModelError {
 pub struct StudentClassifier {
     pub config: StudentConfig,
     pub model: Student,
+    /// The same weights in the fast single-example path, used by `classify`.
+    pub fast: fast::FastStudent,
     pub encoder: LexicalEncoder,
     pub device: Device,
     pub dir: PathBuf,
@@ -149,10 +152,12 @@ impl StudentClassifier {
         let device = Device::Cpu;
         let tensors = candle_core::safetensors::load(&weights, &device)
             .map_err(|e| ModelError::Invalid { path: weights.clone(), reason: e.to_string() })?;
+        let fast = fast::FastStudent::new(&tensors, &config.model);
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &device);
         let model = Student::load(vb, &config.model)
-            .map_err(|e| ModelError::Invalid { path: weights, reason: e.to_string() })?;
-        Ok(StudentClassifier { config, model, encoder, device, dir: dir.to_path_buf() })
+            .map_err(|e| ModelError::Invalid { path: weights.clone(), reason: e.to_string() })?;
+        let fast = fast.map_err(|e| ModelError::Invalid { path: weights, reason: e.to_string() })?;
+        Ok(StudentClassifier { config, model, fast, encoder, device, dir: dir.to_path_buf() })
     }
 
     /// Calibrated probabilities for a batch of inputs.
@@ -171,8 +176,7 @@ impl Classifier for StudentClassifier {
     fn classify(&self, input: &Input<'_>) -> Result<Probs, ClassifyError> {
         let fail = |reason: String| ClassifyError::Failed { name: "student".into(), reason };
         let mi = model_input(&self.encoder, input).map_err(|e| fail(e.to_string()))?;
-        let p = self.probs_batch(&[&mi]).map_err(|e| fail(e.to_string()))?;
-        Ok(Probs(p[0]))
+        Ok(Probs(self.fast.probs(&mi, self.config.temperature)))
     }
 }
 
