@@ -384,6 +384,17 @@ fn bad_case_files_exit_2_naming_file_line_and_field() {
 }
 
 #[test]
+fn eval_under_asr_noise_is_seeded() {
+    let args = ["eval", "--classifier", "rules", "--data", "data/dev.jsonl", "--json", "--noise", "0.3"];
+    let a = stdout_json(&run(&args));
+    let b = stdout_json(&run(&args));
+    assert_eq!(a["confusion"], b["confusion"], "same seed, same noise");
+    let clean = stdout_json(&run(&["eval", "--classifier", "rules", "--data", "data/dev.jsonl", "--json"]));
+    assert!(a["macro_f1"].as_f64().unwrap() < clean["macro_f1"].as_f64().unwrap() - 0.05, "noise hurts the rules");
+    assert_bad_input(&run(&["eval", "--classifier", "rules", "--data", "data/dev.jsonl", "--noise", "1.5"]), "--noise");
+}
+
+#[test]
 fn bad_arguments_exit_2() {
     assert_bad_input(
         &run(&["classify", "--classifier", "rules", "--robot-text", ROBOT, "--elapsed", "NaN", "--user-text", "x"]),

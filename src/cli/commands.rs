@@ -68,9 +68,13 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Eval { data, classifier, model, rules, json } => {
+        Command::Eval { data, noise, noise_seed, classifier, model, rules, json } => {
             let decider = decider(classifier, &model, &rules)?;
-            let cases = read_cases(&data).map_err(bad)?;
+            let mut cases = read_cases(&data).map_err(bad)?;
+            if !(0.0..=1.0).contains(&noise) {
+                return Err(bad(anyhow!("--noise must be a word error rate in [0, 1], got {noise}")));
+            }
+            bargein::eval::add_asr_noise(&mut cases, noise, noise_seed);
             let report = evaluate(&decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", data.display())))?;
             if json {
                 println!("{}", serde_json::to_string(&report).map_err(super::internal)?);

@@ -89,6 +89,11 @@ pub enum Command {
         /// JSONL case file.
         #[arg(long)]
         data: PathBuf,
+        /// Score under seeded synthetic ASR noise at this word error rate (0-1, e.g. 0.15).
+        #[arg(long, default_value_t = 0.0)]
+        noise: f64,
+        #[arg(long, default_value_t = 1)]
+        noise_seed: u64,
         #[arg(long, value_enum, default_value_t = ClassifierKind::Student)]
         classifier: ClassifierKind,
         /// Student model directory.

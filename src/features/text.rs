@@ -56,6 +56,44 @@ pub fn ends_with_resume_punctuation(word: &str) -> bool {
     trimmed.ends_with(RESUME_PUNCTUATION)
 }
 
+/// Seeded synthetic ASR noise at word error rate `wer` (0..1): each word is, with probability
+/// `wer`, substituted (60%: a letter dropped, doubled or changed, as a misrecognition), deleted
+/// (25%) or followed by an inserted short word (15%: "uh", "um", "the", "a", "and"); case and
+/// punctuation are always lost when `wer > 0`, as many recognisers give them.
+pub fn asr_noise(text: &str, wer: f64, rng: &mut impl rand::Rng) -> String {
+    if wer <= 0.0 {
+        return text.to_string();
+    }
+    const INSERTS: &[&str] = &["uh", "um", "the", "a", "and"];
+    const VOWELS: &[char] = &['a', 'e', 'i', 'o', 'u'];
+    let mut out: Vec<String> = Vec::new();
+    for w in normalize_words(text) {
+        if !rng.random_bool(wer.min(1.0)) {
+            out.push(w);
+            continue;
+        }
+        let op = rng.random::<f64>();
+        if op < 0.6 {
+            let mut chars: Vec<char> = w.chars().collect();
+            let i = rng.random_range(0..chars.len());
+            match rng.random_range(0..3) {
+                0 if chars.len() > 1 => {
+                    chars.remove(i);
+                }
+                1 => chars.insert(i, chars[i]),
+                _ => chars[i] = VOWELS[rng.random_range(0..VOWELS.len())],
+            }
+            out.push(chars.into_iter().collect());
+        } else if op < 0.85 {
+            // deleted
+        } else {
+            out.push(w);
+            out.push(INSERTS[rng.random_range(0..INSERTS.len())].to_string());
+        }
+    }
+    out.join(" ")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -85,5 +123,28 @@ mod tests {
         assert!(ends_with_resume_punctuation("said:\""));
         assert!(!ends_with_resume_punctuation("parachute"));
         assert!(!ends_with_resume_punctuation("-"));
+    }
+
+    #[test]
+    fn asr_noise_is_seeded_and_scales_with_wer() {
+        use rand::SeedableRng;
+        let text = "Could you tell me how many of the twelve items we still need to pick, please?";
+        let mut a = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut b = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        assert_eq!(asr_noise(text, 0.3, &mut a), asr_noise(text, 0.3, &mut b));
+        assert_eq!(asr_noise(text, 0.0, &mut a), text);
+        let clean = normalize_words(text);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let changed = |wer: f64, rng: &mut rand_chacha::ChaCha8Rng| {
+            (0..200)
+                .map(|_| {
+                    let noisy = normalize_words(&asr_noise(text, wer, rng));
+                    clean.iter().zip(&noisy).filter(|(x, y)| x != y).count() + clean.len().abs_diff(noisy.len())
+                })
+                .sum::<usize>()
+        };
+        let (low, high) = (changed(0.05, &mut rng), changed(0.3, &mut rng));
+        assert!(high > 3 * low, "{low} vs {high}");
+        assert_eq!(asr_noise("Hello, World!", 1e-9, &mut rng), "hello world");
     }
 }
