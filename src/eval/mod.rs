@@ -239,6 +239,20 @@ pub fn evaluate_with_audio(
     })
 }
 
+/// Replaces each case's `user_text` by a seeded noisy transcript at word error rate `wer` (see
+/// [`crate::features::text::asr_noise`]); the noise of a case depends only on the seed and its id.
+pub fn add_asr_noise(cases: &mut [Case], wer: f64, seed: u64) {
+    use rand::SeedableRng;
+    for c in cases {
+        let mut h: u64 = 0xcbf29ce484222325 ^ seed;
+        for b in c.id.bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x100000001b3);
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(h);
+        c.user_text = crate::features::text::asr_noise(&c.user_text, wer, &mut rng);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -271,19 +285,5 @@ mod tests {
         assert_eq!(percentile(&v, 99.0), 99.0);
         assert_eq!(percentile(&[3.0], 99.0), 3.0);
         assert_eq!(percentile(&[], 50.0), 0.0);
-    }
-}
-
-/// Replaces each case's `user_text` by a seeded noisy transcript at word error rate `wer` (see
-/// [`crate::features::text::asr_noise`]); the noise of a case depends only on the seed and its id.
-pub fn add_asr_noise(cases: &mut [Case], wer: f64, seed: u64) {
-    use rand::SeedableRng;
-    for c in cases {
-        let mut h: u64 = 0xcbf29ce484222325 ^ seed;
-        for b in c.id.bytes() {
-            h = (h ^ b as u64).wrapping_mul(0x100000001b3);
-        }
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(h);
-        c.user_text = crate::features::text::asr_noise(&c.user_text, wer, &mut rng);
     }
 }
