@@ -39,6 +39,22 @@ impl Query {
         }
     }
 
+    /// What a classifier sees of this query, with the robot's `words`, `said` of them spoken
+    /// and `remaining_s` of planned speech left.
+    pub fn input<'a>(&'a self, words: &'a [&'a str], said: usize, remaining_s: f64) -> Input<'a> {
+        let said = said.min(words.len());
+        Input {
+            context: &self.context,
+            history: &self.history,
+            said: &words[..said],
+            unsaid: &words[said..],
+            user_text: &self.user_text,
+            elapsed_s: self.elapsed_s,
+            remaining_s,
+            acoustic: self.acoustic.as_ref(),
+        }
+    }
+
     pub fn from_case(case: &Case) -> Query {
         Query {
             context: case.context.clone(),
@@ -139,19 +155,7 @@ impl Decider {
         let remaining = q.remaining_s.unwrap_or_else(|| clock.remaining_s(q.elapsed_s, said, words.len()));
         let user_words = counted_words(&q.user_text);
         let detection = self.detector.detect(&q.user_text, q.elapsed_s, remaining);
-        let classify = || {
-            let input = Input {
-                context: &q.context,
-                history: &q.history,
-                said: &words[..said],
-                unsaid: &words[said..],
-                user_text: &q.user_text,
-                elapsed_s: q.elapsed_s,
-                remaining_s: remaining,
-                acoustic: q.acoustic.as_ref(),
-            };
-            self.classifier.classify(&input)
-        };
+        let classify = || self.classifier.classify(&q.input(&words, said, remaining));
         let (probs, strategy, decided_by) = match Policy::for_detection(&detection) {
             Some(strategy) => {
                 let probs = match detection {

@@ -179,10 +179,6 @@ pub fn noise(kind: &str, n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
     }
 }
 
-fn is_question(text: &str) -> bool {
-    crate::respond::is_question(text)
-}
-
 /// Renders one case into `out_dir`.
 pub fn render_case(case: &Case, cfg: &RenderConfig, out_dir: &Path) -> Result<Rendered, RenderError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed_for(cfg.seed, &case.id));
@@ -197,7 +193,7 @@ pub fn render_case(case: &Case, cfg: &RenderConfig, out_dir: &Path) -> Result<Re
     if text.is_empty() {
         return Err(RenderError::Case { id: case.id.clone(), reason: "empty user_text".into() });
     }
-    if is_question(&text) && !text.ends_with('?') {
+    if crate::respond::is_question(&text) && !text.ends_with('?') {
         text = text.trim_end_matches(['.', ',', '!', '-']).to_string() + "?";
     }
     let (user, sr) = espeak(&cfg.espeak, &text, &voice, wpm, pitch)?;

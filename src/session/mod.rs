@@ -365,7 +365,7 @@ impl Session {
                         SpeechClock::WordTimes { starts, end }
                     }
                 };
-                self.close_turn(t);
+                self.close_turn();
                 self.turn = Some(RobotTurn {
                     text,
                     words,
@@ -460,7 +460,7 @@ impl Session {
         Ok(out)
     }
 
-    fn close_turn(&mut self, _t: f64) {
+    fn close_turn(&mut self) {
         if let Some(turn) = self.turn.take() {
             if !turn.over && self.overlap.is_none() {
                 self.history.push(Turn { role: crate::classify::Role::Robot, text: turn.text });

@@ -12,7 +12,7 @@ pub mod vocab;
 use crate::classify::student::{
     make_batch, model_input, ModelConfig, ModelInput, Student, StudentConfig, FORMAT_VERSION,
 };
-use crate::classify::{Input, Intent};
+use crate::classify::Intent;
 use crate::data::{atomic_write, read_cases, Case};
 use crate::eval::Tally;
 use crate::features::lexical::{LexicalConfig, LexicalEncoder};
@@ -176,18 +176,10 @@ pub fn case_input(
     acoustic: Option<&AcousticSummary>,
 ) -> Result<ModelInput, TrainError> {
     let words = robot_words(&case.robot_text);
-    let said = case.said().min(words.len());
-    let input = Input {
-        context: &case.context,
-        history: &case.history,
-        said: &words[..said],
-        unsaid: &words[said..],
-        user_text: &case.user_text,
-        elapsed_s: case.elapsed_s,
-        remaining_s: case.remaining(),
-        acoustic,
-    };
-    model_input(enc, &input).map_err(|e| TrainError::Other(format!("{}: {e}", case.id)))
+    let mut q = crate::pipeline::Query::from_case(case);
+    q.acoustic = acoustic.cloned();
+    model_input(enc, &q.input(&words, case.said(), case.remaining()))
+        .map_err(|e| TrainError::Other(format!("{}: {e}", case.id)))
 }
 
 fn soft_target(c: &Case) -> [f32; 4] {

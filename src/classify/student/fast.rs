@@ -11,9 +11,8 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 
 struct Lin {
-    /// `[out, in]` row-major (candle's layout).
-    w: Vec<f32>,
-    /// The transpose, `[in, out]` row-major: rows of outputs to accumulate.
+    /// The transpose of candle's `[out, in]` weight, `[in, out]` row-major: rows of outputs to
+    /// accumulate.
     wt: Vec<f32>,
     b: Vec<f32>,
     out: usize,
@@ -79,7 +78,7 @@ fn lin(t: &HashMap<String, Tensor>, name: &str, inp: usize, out: usize) -> candl
             wt[i * out + o] = w[o * inp + i];
         }
     }
-    Ok(Lin { w, wt, b, out, inp })
+    Ok(Lin { wt, b, out, inp })
 }
 
 fn norm(t: &HashMap<String, Tensor>, name: &str) -> candle_core::Result<Norm> {
@@ -111,7 +110,6 @@ fn linear(l: &Lin, x: &[f32], rows: usize, y: &mut Vec<f32>) {
             }
         }
     }
-    let _ = &l.w;
 }
 
 /// `y[r, :] += sum_k x[r, k] * wt[k, :]` for `rows` rows of `x` (`inp` wide) and `y` (`out` wide,
