@@ -48,6 +48,7 @@ fn tiny_model(dir: &Path) -> bargein::train::TrainReport {
         fallback_below: 0.6,
         init_embeddings: None,
         dropout: 0.1,
+        asr_noise: 0.1,
     };
     train(&cfg, &dir.join("model"), |_| {}).unwrap()
 }

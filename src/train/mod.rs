@@ -83,6 +83,10 @@ pub struct TrainConfig {
     /// Dropout on the embeddings and after attention and feed-forward, during training.
     #[serde(default)]
     pub dropout: f32,
+    /// Word error rate of the synthetic ASR noise put on the user's words of half the training
+    /// examples (a seeded noisy copy of each; 0 disables).
+    #[serde(default)]
+    pub asr_noise: f64,
 }
 
 fn yes() -> bool {
@@ -367,6 +371,19 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
             None => None,
         });
     }
+    // a seeded noisy copy of every training example, used for half of them each epoch
+    let (noisy_text, noisy_audio) = if cfg.asr_noise > 0.0 {
+        let mut noisy_cases = train_cases.clone();
+        crate::eval::add_asr_noise(&mut noisy_cases, cfg.asr_noise, cfg.seed);
+        let text: Vec<ModelInput> = noisy_cases.iter().map(|c| case_input(&enc, c, None)).collect::<Result<_, _>>()?;
+        let audio: Vec<Option<ModelInput>> = noisy_cases
+            .iter()
+            .map(|c| audio.get(&c.id).map(|a| case_input(&enc, c, Some(a))).transpose())
+            .collect::<Result<_, _>>()?;
+        (Some(text), Some(audio))
+    } else {
+        (None, None)
+    };
     let dev_text: Vec<ModelInput> = dev_cases.iter().map(|c| case_input(&enc, c, None)).collect::<Result<_, _>>()?;
     let dev_audio: Vec<ModelInput> = dev_cases
         .iter()
@@ -443,9 +460,16 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
             opt.set_learning_rate(lr);
             let examples: Vec<&ModelInput> = chunk
                 .iter()
-                .map(|&i| match &train_audio[i] {
-                    Some(a) if rng.random::<f64>() >= cfg.audio_dropout => a,
-                    _ => &train_text[i],
+                .map(|&i| {
+                    let noisy = noisy_text.is_some() && rng.random_bool(0.5);
+                    let (text, with_audio) = match (noisy, &noisy_text, &noisy_audio) {
+                        (true, Some(t), Some(a)) => (&t[i], &a[i]),
+                        _ => (&train_text[i], &train_audio[i]),
+                    };
+                    match with_audio {
+                        Some(a) if rng.random::<f64>() >= cfg.audio_dropout => a,
+                        _ => text,
+                    }
                 })
                 .collect();
             let batch = make_batch(&examples, &mcfg, enc.pad, &dev)?;
