@@ -271,14 +271,7 @@ fn fan_in_of(data: &HashMap<String, candle_core::Var>, bias_name: &str) -> usize
 
 /// Predicted probabilities (softmax of logits / t) for `inputs`, in batches.
 fn predict(model: &Student, inputs: &[&ModelInput], pad: u32, t: f64) -> Result<Vec<[f32; 4]>, TrainError> {
-    let mut out = Vec::with_capacity(inputs.len());
-    for chunk in inputs.chunks(256) {
-        let batch = make_batch(chunk, &model.config, pad, &Device::Cpu)?;
-        let logits = (model.forward(&batch)? / t)?;
-        let p = candle_nn::ops::softmax(&logits, D::Minus1)?.to_vec2::<f32>()?;
-        out.extend(p.into_iter().map(|r| [r[0], r[1], r[2], r[3]]));
-    }
-    Ok(out)
+    Ok(logits_of(model, inputs, pad)?.iter().map(|l| softmax_t(l, t).map(|p| p as f32)).collect())
 }
 
 fn logits_of(model: &Student, inputs: &[&ModelInput], pad: u32) -> Result<Vec<[f32; 4]>, TrainError> {
