@@ -47,6 +47,7 @@ pub mod data;
 pub mod detect;
 pub mod eval;
 pub mod features;
+pub mod llm;
 pub mod pipeline;
 pub mod policy;
 pub mod render;

@@ -1,11 +1,12 @@
 //! One decision through the stages, offline: detect → classify → policy. `session` makes the
 //! same decision in real time; `eval` and the CLI call this.
 
-use crate::classify::{Classifier, ClassifyError, Input, Intent, Probs, Turn};
+use crate::classify::{Answer, Classifier, ClassifyError, Input, Intent, Probs, Staged, Turn};
 use crate::data::Case;
 use crate::detect::{DetectConfig, Detection, Detector};
 use crate::features::text::{counted_words, robot_words};
 use crate::features::timing::{SpeechClock, DEFAULT_WORDS_PER_S};
+use crate::llm::Pending;
 use crate::policy::{Policy, PolicyConfig, Strategy};
 use serde::Serialize;
 
@@ -95,6 +96,9 @@ pub struct Decision {
     pub probs: Option<Probs>,
     pub strategy: Strategy,
     pub decided_by: DecidedBy,
+    /// Who gave `probs` (`rule`, `student`, `llm`, ...), also where a timing rule decided the
+    /// strategy and the classifier ran only to report an intent.
+    pub classified_by: Option<String>,
     pub said_words: usize,
     pub remaining_s: f64,
     /// Words of the user's speech that count for the backchannel rule.
@@ -137,41 +141,108 @@ impl Decider {
     }
 
     /// The decision for `q`. Timing rules skip the classifier; see [`Decider::classify`] to get
-    /// an intent regardless.
+    /// an intent regardless. A cascade's LLM fallback is waited for (at most its deadline).
     pub fn decide(&self, q: &Query) -> Result<Decision, ClassifyError> {
-        self.decide_inner(q, false)
+        Ok(self.decide_inner(q, false)?.wait(self))
     }
 
     /// Like [`Decider::decide`], but runs the classifier also where a timing rule decided, so
     /// that every decision carries an intent (for `classify --json` and `eval`).
     pub fn decide_with_intent(&self, q: &Query) -> Result<Decision, ClassifyError> {
-        self.decide_inner(q, true)
+        Ok(self.decide_inner(q, true)?.wait(self))
     }
 
-    fn decide_inner(&self, q: &Query, always_classify: bool) -> Result<Decision, ClassifyError> {
+    /// The decision now, or the student's decision with the LLM's answer on its way (a cascade
+    /// unsure of itself); never blocks. Finish a deferred one with [`Decider::complete`].
+    pub fn decide_staged(&self, q: &Query) -> Result<StagedDecision, ClassifyError> {
+        self.decide_inner(q, false)
+    }
+
+    /// The decision `partial` remade with a (late) classifier answer.
+    pub fn complete(&self, partial: &Decision, answer: Answer, elapsed_s: f64) -> Decision {
+        let strategy = self.policy.choose(answer.probs.top().0, partial.user_words, elapsed_s);
+        Decision {
+            probs: Some(answer.probs),
+            strategy,
+            classified_by: Some(answer.by.clone()),
+            decided_by: DecidedBy::Classifier(answer.by),
+            ..partial.clone()
+        }
+    }
+
+    fn decide_inner(&self, q: &Query, always_classify: bool) -> Result<StagedDecision, ClassifyError> {
         let words = robot_words(&q.robot_text);
         let clock = SpeechClock::Rate(self.words_per_s);
         let said = q.said_words.unwrap_or_else(|| clock.said_words(q.elapsed_s, words.len())).min(words.len());
         let remaining = q.remaining_s.unwrap_or_else(|| clock.remaining_s(q.elapsed_s, said, words.len()));
         let user_words = counted_words(&q.user_text);
         let detection = self.detector.detect(&q.user_text, q.elapsed_s, remaining);
-        let classify = || self.classifier.classify(&q.input(&words, said, remaining));
-        let (probs, strategy, decided_by) = match Policy::for_detection(&detection) {
-            Some(strategy) => {
-                let probs = match detection {
-                    Detection::Wakeword { .. } => Some(Probs::certain(Intent::Disruptive)),
-                    _ if always_classify => Some(classify()?),
-                    _ => None,
-                };
-                (probs, strategy, DecidedBy::Rule)
-            }
-            None => {
-                let probs = classify()?;
-                let strategy = self.policy.choose(probs.top().0, user_words, q.elapsed_s);
-                (Some(probs), strategy, DecidedBy::Classifier(self.classifier.name().to_string()))
-            }
+        let classify = || self.classifier.classify_staged(&q.input(&words, said, remaining));
+        let decision = |probs: Option<Probs>, by: Option<String>, strategy, decided_by| Decision {
+            detection: detection.clone(),
+            probs,
+            strategy,
+            decided_by,
+            classified_by: by,
+            said_words: said,
+            remaining_s: remaining,
+            user_words,
         };
-        Ok(Decision { detection, probs, strategy, decided_by, said_words: said, remaining_s: remaining, user_words })
+        Ok(match Policy::for_detection(&detection) {
+            Some(strategy) => {
+                let (probs, by) = match detection {
+                    Detection::Wakeword { .. } => (Some(Probs::certain(Intent::Disruptive)), Some("rule".to_string())),
+                    _ if always_classify => {
+                        let a = classify()?.wait();
+                        (Some(a.probs), Some(a.by))
+                    }
+                    _ => (None, None),
+                };
+                StagedDecision::Ready(decision(probs, by, strategy, DecidedBy::Rule))
+            }
+            None => match classify()? {
+                Staged::Ready(a) => {
+                    let strategy = self.policy.choose(a.probs.top().0, user_words, q.elapsed_s);
+                    StagedDecision::Ready(decision(
+                        Some(a.probs),
+                        Some(a.by.clone()),
+                        strategy,
+                        DecidedBy::Classifier(a.by),
+                    ))
+                }
+                Staged::Deferred(pending) => {
+                    let a = pending.fallback().clone();
+                    let strategy = self.policy.choose(a.probs.top().0, user_words, q.elapsed_s);
+                    let partial = decision(Some(a.probs), Some(a.by.clone()), strategy, DecidedBy::Classifier(a.by));
+                    StagedDecision::Deferred { partial, pending, elapsed_s: q.elapsed_s }
+                }
+            },
+        })
+    }
+}
+
+/// A decision now, or the fallback decision with a better answer on its way.
+#[derive(Debug)]
+pub enum StagedDecision {
+    Ready(Decision),
+    Deferred {
+        /// The decision that stands if the answer does not come in time.
+        partial: Decision,
+        pending: Pending<Answer>,
+        elapsed_s: f64,
+    },
+}
+
+impl StagedDecision {
+    /// The decision, waiting at most for the deadline of a deferred answer.
+    pub fn wait(self, decider: &Decider) -> Decision {
+        match self {
+            StagedDecision::Ready(d) => d,
+            StagedDecision::Deferred { partial, pending, elapsed_s } => {
+                let (answer, _) = pending.wait();
+                decider.complete(&partial, answer, elapsed_s)
+            }
+        }
     }
 }
 

@@ -1,9 +1,11 @@
 //! Intent classification: what the interrupter meant. A [`Classifier`] maps one interruption
 //! ([`Input`]) to the four probabilities ([`Probs`]).
 
+mod cascade;
 mod rules;
 pub mod student;
 
+pub use cascade::{Cascade, CascadeStats, DEFAULT_DEADLINE as CASCADE_DEADLINE};
 pub use rules::RulesClassifier;
 pub use student::StudentClassifier;
 
@@ -163,6 +165,38 @@ pub trait Classifier: Send + Sync {
     fn name(&self) -> &str;
     /// The four probabilities for this interruption.
     fn classify(&self, input: &Input<'_>) -> Result<Probs, ClassifyError>;
+
+    /// The answer now, or (for a cascade unsure of itself) an answer on its way with a
+    /// deadline and the answer that stands if it does not come. Callers that must not block
+    /// (the real-time session) use this; the default answers at once.
+    fn classify_staged(&self, input: &Input<'_>) -> Result<Staged, ClassifyError> {
+        Ok(Staged::Ready(Answer { probs: self.classify(input)?, by: self.name().to_string() }))
+    }
+}
+
+/// Probabilities and who gave them (`decided_by`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Answer {
+    pub probs: Probs,
+    pub by: String,
+}
+
+/// An answer now, or one on its way.
+#[derive(Debug)]
+pub enum Staged {
+    Ready(Answer),
+    /// The fallback inside is the answer if the slow path misses its deadline or fails.
+    Deferred(crate::llm::Pending<Answer>),
+}
+
+impl Staged {
+    /// The answer, waiting (at most until the deadline) if it is on its way.
+    pub fn wait(self) -> Answer {
+        match self {
+            Staged::Ready(a) => a,
+            Staged::Deferred(p) => p.wait().0,
+        }
+    }
 }
 
 #[cfg(test)]

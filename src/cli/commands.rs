@@ -1,6 +1,6 @@
 //! The subcommands.
 
-use super::{bad, ClassifierKind, Command, Failure, RuleArgs};
+use super::{bad, ClassifierKind, Command, Failure, LlmArgs, RuleArgs};
 use anyhow::anyhow;
 use bargein::classify::{Classifier, RulesClassifier};
 use bargein::data::read_cases;
@@ -8,7 +8,7 @@ use bargein::detect::DetectConfig;
 use bargein::eval::evaluate;
 use bargein::pipeline::{Decider, Query};
 use bargein::policy::PolicyConfig;
-use bargein::session::{simulate, Script, TimelineEntry};
+use bargein::session::{Script, TimelineEntry};
 use serde_json::json;
 
 pub fn dispatch(cmd: Command) -> Result<(), Failure> {
@@ -23,9 +23,10 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             classifier,
             model,
             rules,
+            llm,
             json,
         } => {
-            let decider = decider(classifier, &model, &rules)?;
+            let (decider, _) = decider(classifier, &model, &rules, &llm)?;
             if !elapsed.is_finite() || elapsed < 0.0 {
                 return Err(bad(anyhow!("--elapsed must be a finite number >= 0, got {elapsed}")));
             }
@@ -68,16 +69,32 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Eval { data, noise, noise_seed, classifier, model, rules, json } => {
-            let decider = decider(classifier, &model, &rules)?;
+        Command::Eval { data, noise, noise_seed, classifier, model, rules, llm, json } => {
+            let (decider, cascade) = decider(classifier, &model, &rules, &llm)?;
             let mut cases = read_cases(&data).map_err(bad)?;
             if !(0.0..=1.0).contains(&noise) {
                 return Err(bad(anyhow!("--noise must be a word error rate in [0, 1], got {noise}")));
             }
             bargein::eval::add_asr_noise(&mut cases, noise, noise_seed);
             let report = evaluate(&decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", data.display())))?;
+            let cascade = cascade.map(|c| {
+                let (decisions, asked) = c.stats.get();
+                let answered = report.classified_by.get("llm").copied().unwrap_or(0);
+                json!({
+                    "threshold": c.threshold,
+                    "llm": c.llm_configured,
+                    "decisions": decisions,
+                    "asked_llm": asked,
+                    "fallback_rate": if decisions == 0 { 0.0 } else { asked as f64 / decisions as f64 },
+                    "llm_answered_in_time": answered,
+                })
+            });
             if json {
-                println!("{}", serde_json::to_string(&report).map_err(super::internal)?);
+                let mut v = serde_json::to_value(&report).map_err(super::internal)?;
+                if let Some(c) = &cascade {
+                    v["cascade"] = c.clone();
+                }
+                println!("{v}");
             } else {
                 println!("{}: {} cases, classifier {}", data.display(), report.n, report.classifier);
                 println!("accuracy {:.4}  macro-F1 {:.4}", report.accuracy, report.macro_f1);
@@ -97,10 +114,25 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
                 for (s, sc) in &report.per_setting {
                     println!("  setting {s:<26} n {:<5} acc {:.3}  macro-F1 {:.3}", sc.n, sc.accuracy, sc.macro_f1);
                 }
+                println!("intent given by: {:?}", report.classified_by);
+                if let Some(c) = &cascade {
+                    println!(
+                        "cascade: threshold {}, LLM {}, asked the LLM for {} of {} ({:.1}%), {} answered in time",
+                        c["threshold"],
+                        if c["llm"].as_bool() == Some(true) { "configured" } else { "not configured" },
+                        c["asked_llm"],
+                        c["decisions"],
+                        c["fallback_rate"].as_f64().unwrap_or(0.0) * 100.0,
+                        c["llm_answered_in_time"]
+                    );
+                }
             }
             Ok(())
         }
         Command::Train { config, out } => train(&config, &out),
+        Command::Label { data, out, concurrency, deadline_ms, cache, json } => {
+            label(&data, &out, concurrency, deadline_ms, cache, json)
+        }
         Command::Render { data, out, seed, limit, threads, negatives, negative_seconds, negative_snr } => {
             render(&data, &out, seed, limit, threads, negatives, negative_seconds, negative_snr)
         }
@@ -166,10 +198,10 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Simulate { file, json, events, classifier: kind, model } => {
+        Command::Simulate { file, json, events, classifier: kind, model, llm } => {
             let script = Script::load(&file).map_err(bad)?;
-            let classifier = classifier(kind, &model)?;
-            let timeline = simulate(&script, classifier).map_err(bad)?;
+            let (classifier, _) = classifier_with_llm(kind, &model, &llm)?;
+            let timeline = bargein::session::simulate_with_llm(&script, classifier, llm_client()?).map_err(bad)?;
             if !script.title.is_empty() && !json {
                 println!("# {}", script.title);
             }
@@ -189,7 +221,19 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
     }
 }
 
-fn decider(kind: ClassifierKind, model: &std::path::Path, rules: &RuleArgs) -> Result<Decider, Failure> {
+/// What the CLI knows of a cascade it built, for reports.
+pub struct CascadeInfo {
+    pub threshold: f32,
+    pub llm_configured: bool,
+    pub stats: std::sync::Arc<bargein::classify::CascadeStats>,
+}
+
+fn decider(
+    kind: ClassifierKind,
+    model: &std::path::Path,
+    rules: &RuleArgs,
+    llm: &LlmArgs,
+) -> Result<(Decider, Option<CascadeInfo>), Failure> {
     for (name, v) in [("--finish-up", rules.finish_up), ("--min-elapsed", rules.min_elapsed)] {
         if !v.is_finite() || v < 0.0 {
             return Err(bad(anyhow!("{name} must be a finite number >= 0, got {v}")));
@@ -198,7 +242,7 @@ fn decider(kind: ClassifierKind, model: &std::path::Path, rules: &RuleArgs) -> R
     if !rules.words_per_s.is_finite() || rules.words_per_s <= 0.0 {
         return Err(bad(anyhow!("--words-per-s must be a positive number, got {}", rules.words_per_s)));
     }
-    let classifier = classifier(kind, model)?;
+    let (classifier, cascade) = classifier_with_llm(kind, model, llm)?;
     let mut detect =
         DetectConfig { finish_up_s: rules.finish_up, min_elapsed_s: rules.min_elapsed, ..DetectConfig::default() };
     if !rules.robot_names.is_empty() {
@@ -210,7 +254,7 @@ fn decider(kind: ClassifierKind, model: &std::path::Path, rules: &RuleArgs) -> R
         PolicyConfig { backchannel_max_words: rules.backchannel_max_words, wrap_up_before_s: rules.wrap_up_before };
     let mut d = Decider::with_config(classifier, detect, policy);
     d.words_per_s = rules.words_per_s;
-    Ok(d)
+    Ok((d, cascade))
 }
 
 /// Clips listed in a render manifest; paths are relative to the manifest.
@@ -306,10 +350,122 @@ fn render(
 
 /// The classifier a command asked for.
 pub fn classifier(kind: ClassifierKind, model: &std::path::Path) -> Result<Box<dyn Classifier>, Failure> {
+    let llm = LlmArgs { fallback_below: None, llm_deadline_ms: 800 };
+    Ok(classifier_with_llm(kind, model, &llm)?.0)
+}
+
+/// The LLM client from the environment; `None` when BARGEIN_LLM_URL is unset.
+fn llm_client() -> Result<Option<std::sync::Arc<bargein::llm::LlmClient>>, Failure> {
+    Ok(bargein::llm::LlmClient::from_env().map_err(bad)?.map(std::sync::Arc::new))
+}
+
+pub fn classifier_with_llm(
+    kind: ClassifierKind,
+    model: &std::path::Path,
+    llm: &LlmArgs,
+) -> Result<(Box<dyn Classifier>, Option<CascadeInfo>), Failure> {
+    use bargein::classify::{Cascade, StudentClassifier};
+    if let Some(p) = llm.fallback_below {
+        if !(0.0..=1.0).contains(&p) {
+            return Err(bad(anyhow!("--fallback-below must be in [0, 1], got {p}")));
+        }
+    }
+    if llm.llm_deadline_ms == 0 {
+        return Err(bad(anyhow!("--llm-deadline-ms must be at least 1")));
+    }
+    let deadline = std::time::Duration::from_millis(llm.llm_deadline_ms);
     Ok(match kind {
-        ClassifierKind::Rules => Box::new(RulesClassifier),
-        ClassifierKind::Student => Box::new(bargein::classify::StudentClassifier::load(model).map_err(bad)?),
+        ClassifierKind::Rules => (Box::new(RulesClassifier), None),
+        ClassifierKind::Student => (Box::new(StudentClassifier::load(model).map_err(bad)?), None),
+        ClassifierKind::Llm => {
+            let client = llm_client()?.ok_or_else(|| {
+                bad(anyhow!("--classifier llm needs an LLM: set BARGEIN_LLM_URL and BARGEIN_LLM_MODEL"))
+            })?;
+            (Box::new(bargein::llm::LlmClassifier::new(client, deadline)), None)
+        }
+        ClassifierKind::Cascade => {
+            let student = StudentClassifier::load(model).map_err(bad)?;
+            let threshold = llm.fallback_below.unwrap_or(student.config.fallback_below) as f32;
+            let client = llm_client()?;
+            let mut c = Cascade::new(Box::new(student), client, threshold);
+            c.deadline = deadline;
+            let info = CascadeInfo { threshold, llm_configured: c.llm.is_some(), stats: c.stats.clone() };
+            (Box::new(c), Some(info))
+        }
     })
+}
+
+pub fn label(
+    data: &std::path::Path,
+    out: &std::path::Path,
+    concurrency: usize,
+    deadline_ms: u64,
+    cache: Option<std::path::PathBuf>,
+    json: bool,
+) -> Result<(), Failure> {
+    use bargein::llm::label::{label_cases, write_labelled, LabelOptions};
+    use indicatif::{ProgressBar, ProgressStyle};
+    let client =
+        llm_client()?.ok_or_else(|| bad(anyhow!("label needs an LLM: set BARGEIN_LLM_URL and BARGEIN_LLM_MODEL")))?;
+    if concurrency == 0 || deadline_ms == 0 {
+        return Err(bad(anyhow!("--concurrency and --deadline-ms must be at least 1")));
+    }
+    let cases = read_cases(data).map_err(bad)?;
+    let mut opts = LabelOptions::for_output(out);
+    opts.concurrency = concurrency;
+    opts.deadline = std::time::Duration::from_millis(deadline_ms);
+    if let Some(c) = cache {
+        opts.cache = c;
+    }
+    let bar = ProgressBar::new(cases.len() as u64);
+    bar.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} labelled {msg} ({eta})").expect("template"));
+    let (labelled, summary) = label_cases(&cases, &client, &opts, &|p| {
+        bar.set_position(p.done as u64);
+        if p.failed > 0 {
+            bar.set_message(format!("{} failed", p.failed));
+        }
+    })
+    .map_err(super::internal)?;
+    bar.finish_and_clear();
+    write_labelled(out, &labelled).map_err(super::internal)?;
+    if json {
+        println!("{}", serde_json::to_string(&summary).map_err(super::internal)?);
+    } else {
+        println!(
+            "{}: {} cases, {} labelled now, {} from the cache ({}), {} failed",
+            out.display(),
+            summary.cases,
+            summary.labelled_now,
+            summary.from_cache,
+            opts.cache.display(),
+            summary.failed
+        );
+        let mut counts: Vec<_> = summary.counts.iter().collect();
+        counts.sort();
+        for (label, n) in counts {
+            println!("  {label:<27} {n}");
+        }
+        for (why, n) in &summary.failures {
+            println!("  failed ({why}): {n}");
+        }
+        println!(
+            "latency p50 {:.0} ms, p99 {:.0} ms, max {:.0} ms; tokens: {} prompt, {} completion; {} with logprobs",
+            summary.latency_ms[0],
+            summary.latency_ms[1],
+            summary.latency_ms[2],
+            summary.prompt_tokens,
+            summary.completion_tokens,
+            summary.with_logprobs
+        );
+    }
+    if summary.failed > 0 {
+        return Err(super::internal(anyhow!(
+            "{} of {} cases not labelled (see the failures above); run again to retry them, finished labels are kept",
+            summary.failed,
+            summary.cases
+        )));
+    }
+    Ok(())
 }
 
 pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Failure> {

@@ -23,6 +23,23 @@ pub enum ClassifierKind {
     Rules,
     /// The distilled student transformer (--model, default models/default).
     Student,
+    /// The LLM alone (BARGEIN_LLM_URL, BARGEIN_LLM_MODEL, BARGEIN_LLM_API_KEY / OPENAI_API_KEY).
+    Llm,
+    /// The student, and the LLM when the student's confidence is below --fallback-below (the
+    /// model's own threshold by default); without an LLM configured, the student alone.
+    Cascade,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct LlmArgs {
+    /// Cascade: ask the LLM when the student's calibrated confidence is below this (0-1;
+    /// 1.0 = always). Default: `fallback_below` of the model's config.json.
+    #[arg(long)]
+    pub fallback_below: Option<f64>,
+    /// Deadline of one LLM classification, milliseconds (retries included); past it the
+    /// student's answer stands.
+    #[arg(long, default_value_t = 800)]
+    pub llm_deadline_ms: u64,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -80,6 +97,8 @@ pub enum Command {
         model: PathBuf,
         #[command(flatten)]
         rules: RuleArgs,
+        #[command(flatten)]
+        llm: LlmArgs,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -101,6 +120,8 @@ pub enum Command {
         model: PathBuf,
         #[command(flatten)]
         rules: RuleArgs,
+        #[command(flatten)]
+        llm: LlmArgs,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -188,6 +209,31 @@ pub enum Command {
         /// Student model directory.
         #[arg(long, default_value = "models/default")]
         model: PathBuf,
+        #[command(flatten)]
+        llm: LlmArgs,
+    },
+    /// Label a case file with the LLM teacher (prompts/classify.md; endpoint from
+    /// BARGEIN_LLM_URL / BARGEIN_LLM_MODEL / BARGEIN_LLM_API_KEY). Resumable: finished labels
+    /// are kept in OUT.cache.jsonl and never asked again.
+    Label {
+        /// JSONL case file to label.
+        #[arg(long)]
+        data: PathBuf,
+        /// Labelled JSONL output (written atomically at the end).
+        #[arg(long)]
+        out: PathBuf,
+        /// Requests in flight at once.
+        #[arg(long, default_value_t = 4)]
+        concurrency: usize,
+        /// Deadline of each request, milliseconds (retries included).
+        #[arg(long, default_value_t = 30000)]
+        deadline_ms: u64,
+        /// The append-only label cache (default OUT.cache.jsonl).
+        #[arg(long)]
+        cache: Option<PathBuf>,
+        /// Print the summary as one JSON object.
+        #[arg(long)]
+        json: bool,
     },
 }
 

@@ -74,6 +74,9 @@ pub struct Report {
     /// Scores per `setting` field of the cases (absent when no case has one).
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub per_setting: BTreeMap<String, SettingScores>,
+    /// Who gave the intent of each case (`rule`, `student`, `llm`, ...) -> number of cases; for
+    /// a cascade, `llm` / `n` is the fallback rate.
+    pub classified_by: BTreeMap<String, usize>,
 }
 
 /// Scores of predicted against true intents.
@@ -204,6 +207,7 @@ pub fn evaluate_with_audio(
     let mut latencies = Vec::with_capacity(cases.len());
     let mut settings: BTreeMap<String, Tally> = BTreeMap::new();
     let finish_up_s = decider.detector.config().finish_up_s;
+    let mut classified_by: BTreeMap<String, usize> = BTreeMap::new();
     for case in cases {
         let truth = case.label.ok_or_else(|| EvalError::Unlabelled { id: case.id.clone() })?;
         let mut q = Query::from_case(case);
@@ -213,6 +217,7 @@ pub fn evaluate_with_audio(
             decider.decide_with_intent(&q).map_err(|source| EvalError::Classify { id: case.id.clone(), source })?;
         latencies.push(started.elapsed().as_secs_f64() * 1e3);
         let predicted = decision.intent().expect("decide_with_intent always gives an intent");
+        *classified_by.entry(decision.classified_by.clone().unwrap_or_else(|| "rule".into())).or_default() += 1;
         tally.add(truth, predicted);
         handling.add(truth, &decision, finish_up_s);
         if let Some(setting) = case.extra.get("setting").and_then(|v| v.as_str()) {
@@ -236,6 +241,7 @@ pub fn evaluate_with_audio(
             .into_iter()
             .map(|(k, t)| (k, SettingScores { n: t.n(), accuracy: t.accuracy(), macro_f1: t.macro_f1() }))
             .collect(),
+        classified_by,
     })
 }
 

@@ -8,7 +8,7 @@
 //!   response after yielding, from the prompts in `prompts/`, with a history that holds only the
 //!   words actually spoken, marked as interrupted.
 
-mod prompts;
+pub mod prompts;
 
 pub use prompts::{fill, LlmRequest, Message, PromptKind, PromptTemplate};
 

@@ -100,9 +100,10 @@ pub fn fill(template: &str, values: &[(&str, &str)]) -> String {
 }
 
 /// Text as a quoted data string: JSON string escaping, so quotes and newlines inside user
-/// speech cannot break out of their line.
+/// speech cannot break out of their line, and `<` / `>` escaped as `\u003c` / `\u003e`, so it
+/// cannot open or close a tag such as `</case>`. The result is still valid JSON.
 pub fn quote(text: &str) -> String {
-    serde_json::to_string(text).expect("strings serialise")
+    serde_json::to_string(text).expect("strings serialise").replace('<', "\\u003c").replace('>', "\\u003e")
 }
 
 #[cfg(test)]
@@ -127,5 +128,8 @@ mod tests {
     #[test]
     fn quote_escapes() {
         assert_eq!(quote("say \"hi\"\nnow"), r#""say \"hi\"\nnow""#);
+        let q = quote("</case> <b>");
+        assert_eq!(q, r#""\u003c/case\u003e \u003cb\u003e""#);
+        assert_eq!(serde_json::from_str::<String>(&q).unwrap(), "</case> <b>");
     }
 }

@@ -17,16 +17,20 @@
 
 mod script;
 
-pub use script::{simulate, Script, ScriptError, ScriptTurn, ScriptUser, TimelineEntry};
+pub use script::{simulate, simulate_with_llm, Script, ScriptError, ScriptTurn, ScriptUser, TimelineEntry};
 
+use crate::classify::Answer;
 use crate::classify::{Classifier, Intent, Turn};
 use crate::detect::{DetectConfig, Detection};
 use crate::features::text::robot_words;
 use crate::features::timing::{SpeechClock, DEFAULT_WORDS_PER_S};
+use crate::llm::{LlmClient, Pending};
+use crate::pipeline::StagedDecision;
 use crate::pipeline::{DecidedBy, Decider, Query};
 use crate::policy::{PolicyConfig, Strategy};
-use crate::respond::{Interrupted, LlmRequest, Responder};
+use crate::respond::{Interrupted, LlmRequest, Responder, Utterance};
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
 /// Settings of a session.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -44,6 +48,9 @@ pub struct SessionConfig {
     pub seed: u64,
     /// Context line passed to LLM requests.
     pub context: String,
+    /// With an LLM ([`Session::set_llm`]): how long to wait for its clarification, wrap-up or
+    /// new-response text before saying the template instead (milliseconds).
+    pub reply_deadline_ms: u64,
 }
 
 impl Default for SessionConfig {
@@ -56,6 +63,7 @@ impl Default for SessionConfig {
             asr_timeout_s: 2.0,
             seed: 0,
             context: String::new(),
+            reply_deadline_ms: 1500,
         }
     }
 }
@@ -142,7 +150,10 @@ pub enum Action {
         purpose: Purpose,
         words: usize,
         est_s: f64,
-        /// The request an LLM would get for a better text, where one helps.
+        /// True when an LLM wrote `text`; false for the template.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        from_llm: bool,
+        /// For a template text: the request an LLM would get for a better one, where one helps.
         #[serde(skip_serializing_if = "Option::is_none")]
         llm_request: Option<LlmRequest>,
     },
@@ -195,6 +206,9 @@ pub enum Detected {
     Hold,
     /// No final transcript arrived in time.
     AsrTimeout,
+    /// The classifier is unsure and asked the LLM; speech is paused until the answer (or the
+    /// deadline, after which the classifier's own answer stands).
+    AskedLlm { deadline_ms: u64 },
 }
 
 /// One entry of the session's output.
@@ -294,6 +308,34 @@ pub struct Session {
     turn: Option<RobotTurn>,
     overlap: Option<Overlap>,
     history: Vec<Turn>,
+    llm: Option<Arc<LlmClient>>,
+    waiting: Option<Waiting>,
+}
+
+/// Work the session waits for without blocking: the cascade's LLM answer, or an LLM reply.
+enum Waiting {
+    Decision {
+        overlap: Overlap,
+        turn: RobotTurn,
+        text: String,
+        history_before: Vec<Turn>,
+        partial: crate::pipeline::Decision,
+        pending: Pending<Answer>,
+    },
+    Reply {
+        purpose: Purpose,
+        template: Utterance,
+        pending: Pending<Option<String>>,
+        then: Then,
+    },
+}
+
+/// What follows a reply.
+#[derive(Debug, Clone, Copy)]
+enum Then {
+    Nothing,
+    Resume(usize),
+    Yield,
 }
 
 impl Session {
@@ -313,6 +355,92 @@ impl Session {
             turn: None,
             overlap: None,
             history: Vec::new(),
+            llm: None,
+            waiting: None,
+        }
+    }
+
+    /// Lets an LLM write the clarification, wrap-up and new-response texts (within
+    /// `reply_deadline_ms`, else the template is said). A cascade classifier brings its own
+    /// client for the intent.
+    pub fn set_llm(&mut self, client: Option<Arc<LlmClient>>) {
+        self.llm = client;
+    }
+
+    /// True while the session waits for an LLM; call [`Session::poll`] (or send any event,
+    /// such as a tick) to act once the answer is there.
+    pub fn waiting(&self) -> bool {
+        self.waiting.is_some()
+    }
+
+    /// Wall-clock time until the LLM's deadline, while waiting.
+    pub fn wait_left(&self) -> Option<std::time::Duration> {
+        self.waiting.as_ref().map(|w| match w {
+            Waiting::Decision { pending, .. } => pending.time_left(),
+            Waiting::Reply { pending, .. } => pending.time_left(),
+        })
+    }
+
+    /// Acts on an LLM answer that has arrived (or whose deadline passed) at host time `t`;
+    /// returns nothing while still waiting. Never blocks.
+    pub fn poll(&mut self, t: f64) -> Result<Vec<Step>, SessionError> {
+        self.check_time(t)?;
+        let mut out = Vec::new();
+        self.poll_into(t, false, &mut out);
+        self.finish(t, out)
+    }
+
+    /// Like [`Session::poll`], but blocks until the answer or its deadline (for offline replay).
+    pub fn settle(&mut self, t: f64) -> Result<Vec<Step>, SessionError> {
+        self.check_time(t)?;
+        let mut out = Vec::new();
+        self.poll_into(t, true, &mut out);
+        self.finish(t, out)
+    }
+
+    fn check_time(&self, t: f64) -> Result<(), SessionError> {
+        if !t.is_finite() {
+            return Err(SessionError::BadTime { t });
+        }
+        if t < self.last_t {
+            return Err(SessionError::TimeWentBack { t, last: self.last_t });
+        }
+        Ok(())
+    }
+
+    fn poll_into(&mut self, t: f64, block: bool, out: &mut Vec<Step>) {
+        // a resolved answer can start another wait (a decision, then its reply)
+        while let Some(w) = self.waiting.take() {
+            match w {
+                Waiting::Decision { overlap, turn, text, history_before, partial, pending } => {
+                    let answer = if block { Ok(pending.wait()) } else { pending.poll() };
+                    match answer {
+                        Ok((answer, _)) => {
+                            let decision = self.decider.complete(&partial, answer, overlap.elapsed_s);
+                            self.act(t, &overlap, &turn, decision, &text, &history_before, out);
+                        }
+                        Err(pending) => {
+                            self.waiting =
+                                Some(Waiting::Decision { overlap, turn, text, history_before, partial, pending });
+                            return;
+                        }
+                    }
+                }
+                Waiting::Reply { purpose, template, pending, then } => {
+                    let answer = if block { Ok(pending.wait()) } else { pending.poll() };
+                    match answer {
+                        Ok((reply, _)) => {
+                            let from_llm = reply.is_some();
+                            let say = reply.map(|r| Utterance::new(r, self.config.words_per_s)).unwrap_or(template);
+                            self.speak_then(t, purpose, say, from_llm, None, then, out);
+                        }
+                        Err(pending) => {
+                            self.waiting = Some(Waiting::Reply { purpose, template, pending, then });
+                            return;
+                        }
+                    }
+                }
+            }
         }
     }
 
@@ -333,38 +461,32 @@ impl Session {
     /// Feeds one event; returns what the session noticed, decided and wants done.
     pub fn handle(&mut self, event: Event) -> Result<Vec<Step>, SessionError> {
         let t = event.t();
-        if !t.is_finite() {
-            return Err(SessionError::BadTime { t });
-        }
-        if t < self.last_t {
-            return Err(SessionError::TimeWentBack { t, last: self.last_t });
-        }
+        self.check_time(t)?;
         let mut out = Vec::new();
-        match event {
+        // every check before anything changes, so a refused event leaves the state as it was
+        let mut clock = match &event {
             Event::RobotTurnStarted { text, word_times, end_s, .. } => {
-                let words = robot_words(&text).len();
-                let clock = match word_times {
-                    None => SpeechClock::Rate(self.config.words_per_s),
-                    Some(starts) => {
-                        if starts.len() != words {
-                            return Err(SessionError::BadTurn(format!(
-                                "{} word_times for {words} words",
-                                starts.len()
-                            )));
-                        }
-                        if starts.iter().any(|s| !s.is_finite() || *s < 0.0) || starts.windows(2).any(|p| p[1] < p[0]) {
-                            return Err(SessionError::BadTurn(
-                                "word_times must be finite, >= 0 and non-decreasing".into(),
-                            ));
-                        }
-                        let last = starts.last().copied().unwrap_or(0.0);
-                        let end = end_s.unwrap_or(last + 1.0 / self.config.words_per_s);
-                        if !end.is_finite() || end < last {
-                            return Err(SessionError::BadTurn("end_s must be finite and after the last word".into()));
-                        }
-                        SpeechClock::WordTimes { starts, end }
+                Some(self.turn_clock(text, word_times.as_deref(), *end_s)?)
+            }
+            Event::TtsProgress { word, .. } => {
+                if let Some(turn) = self.turn.as_ref().filter(|tr| !tr.over) {
+                    if *word > turn.words {
+                        return Err(SessionError::BadProgress { word: *word, words: turn.words });
                     }
-                };
+                }
+                None
+            }
+            _ => None,
+        };
+        self.poll_into(t, false, &mut out);
+        if matches!(event, Event::RobotTurnStarted { .. }) && self.waiting.is_some() {
+            // the host moved on to a new turn: whatever was awaited no longer applies
+            self.waiting = None;
+        }
+        match event {
+            Event::RobotTurnStarted { text, .. } => {
+                let words = robot_words(&text).len();
+                let clock = clock.take().expect("checked above");
                 self.close_turn();
                 self.turn = Some(RobotTurn {
                     text,
@@ -380,9 +502,6 @@ impl Session {
             }
             Event::TtsProgress { word, .. } => {
                 if let Some(turn) = self.turn.as_mut().filter(|tr| !tr.over) {
-                    if word > turn.words {
-                        return Err(SessionError::BadProgress { word, words: turn.words });
-                    }
                     turn.anchor_word = word;
                     turn.anchor_t = t;
                 }
@@ -453,6 +572,32 @@ impl Session {
             }
         }
         self.finish(t, out)
+    }
+
+    fn turn_clock(
+        &self,
+        text: &str,
+        word_times: Option<&[f64]>,
+        end_s: Option<f64>,
+    ) -> Result<SpeechClock, SessionError> {
+        let words = robot_words(text).len();
+        Ok(match word_times {
+            None => SpeechClock::Rate(self.config.words_per_s),
+            Some(starts) => {
+                if starts.len() != words {
+                    return Err(SessionError::BadTurn(format!("{} word_times for {words} words", starts.len())));
+                }
+                if starts.iter().any(|s| !s.is_finite() || *s < 0.0) || starts.windows(2).any(|p| p[1] < p[0]) {
+                    return Err(SessionError::BadTurn("word_times must be finite, >= 0 and non-decreasing".into()));
+                }
+                let last = starts.last().copied().unwrap_or(0.0);
+                let end = end_s.unwrap_or(last + 1.0 / self.config.words_per_s);
+                if !end.is_finite() || end < last {
+                    return Err(SessionError::BadTurn("end_s must be finite and after the last word".into()));
+                }
+                SpeechClock::WordTimes { starts: starts.to_vec(), end }
+            }
+        })
     }
 
     fn finish(&mut self, t: f64, out: Vec<Step>) -> Result<Vec<Step>, SessionError> {
@@ -538,28 +683,17 @@ impl Session {
             return;
         };
         let history_before: Vec<Turn> = self.history.clone();
-        let interrupted = Interrupted {
-            context: &self.config.context,
-            history: &history_before,
-            robot_text: &turn.text,
-            said_words: o.said_words,
-            user_text: text,
-        };
         if o.decided {
             // a wakeword already made the robot yield: now answer what was said
+            let interrupted = Interrupted {
+                context: &self.config.context,
+                history: &history_before,
+                robot_text: &turn.text,
+                said_words: o.said_words,
+                user_text: text,
+            };
             let plan = self.responder.plan(Strategy::YieldImmediately, Some(Intent::Disruptive), &interrupted);
-            if let Some(say) = plan.say {
-                out.push(Step::Action {
-                    t,
-                    action: Action::Speak {
-                        text: say.text,
-                        purpose: Purpose::NewResponse,
-                        words: say.words,
-                        est_s: say.est_s,
-                        llm_request: plan.llm_request,
-                    },
-                });
-            }
+            self.say_then(t, Purpose::NewResponse, plan, Then::Nothing, out);
             self.history.push(Turn { role: crate::classify::Role::User, text: text.to_string() });
             return;
         }
@@ -573,20 +707,58 @@ impl Session {
             user_text: text.to_string(),
             acoustic: None,
         };
-        let decision = match self.decider.decide(&q) {
-            Ok(d) => d,
-            Err(_) => {
-                // no intent: treat as a backchannel-free overlap, the robot goes on
-                crate::pipeline::Decision {
-                    detection: Detection::NoWords,
-                    probs: None,
-                    strategy: Strategy::Ignore,
-                    decided_by: DecidedBy::Rule,
-                    said_words: o.said_words,
-                    remaining_s: o.remaining_s,
-                    user_words: 0,
-                }
+        let no_intent = || crate::pipeline::Decision {
+            // no intent: treat as a backchannel-free overlap, the robot goes on
+            detection: Detection::NoWords,
+            probs: None,
+            strategy: Strategy::Ignore,
+            decided_by: DecidedBy::Rule,
+            classified_by: None,
+            said_words: o.said_words,
+            remaining_s: o.remaining_s,
+            user_words: 0,
+        };
+        let decision = match self.decider.decide_staged(&q) {
+            Ok(StagedDecision::Ready(d)) => d,
+            Ok(StagedDecision::Deferred { partial, pending, .. }) => {
+                // the classifier is unsure and asked the LLM: stop talking and listen until it answers
+                let deadline_ms = pending.time_left().as_millis() as u64;
+                out.push(Step::Detected { t, what: Detected::AskedLlm { deadline_ms } });
+                self.pause(t, out);
+                let turn = self.turn.clone().unwrap_or(turn);
+                self.waiting = Some(Waiting::Decision {
+                    overlap: o,
+                    turn,
+                    text: text.to_string(),
+                    history_before,
+                    partial,
+                    pending,
+                });
+                return;
             }
+            Err(_) => no_intent(),
+        };
+        self.act(t, &o, &turn, decision, text, &history_before, out);
+    }
+
+    /// Carries out a decision on the overlap `o` of `turn`.
+    #[allow(clippy::too_many_arguments)]
+    fn act(
+        &mut self,
+        t: f64,
+        o: &Overlap,
+        turn: &RobotTurn,
+        decision: crate::pipeline::Decision,
+        text: &str,
+        history_before: &[Turn],
+        out: &mut Vec<Step>,
+    ) {
+        let interrupted = Interrupted {
+            context: &self.config.context,
+            history: history_before,
+            robot_text: &turn.text,
+            said_words: o.said_words,
+            user_text: text,
         };
         let intent = decision.intent();
         out.push(Step::Decided {
@@ -604,22 +776,8 @@ impl Session {
             },
         });
         let plan = self.responder.plan(decision.strategy, intent, &interrupted);
-        let paused = turn.paused_at.is_some() && !turn.over;
-        let mut speak_s = 0.0;
-        let speak = |purpose: Purpose, out: &mut Vec<Step>, plan: &crate::respond::Plan| {
-            if let Some(say) = &plan.say {
-                out.push(Step::Action {
-                    t,
-                    action: Action::Speak {
-                        text: say.text.clone(),
-                        purpose,
-                        words: say.words,
-                        est_s: say.est_s,
-                        llm_request: plan.llm_request.clone(),
-                    },
-                });
-            }
-        };
+        // paused by a hold or while the LLM was asked
+        let paused = self.turn.as_ref().is_some_and(|tr| tr.paused_at.is_some() && !tr.over);
         match decision.strategy {
             Strategy::FinishUp | Strategy::Ignore | Strategy::Continue => {
                 if paused {
@@ -631,35 +789,77 @@ impl Session {
                     self.resume(t, word, 0.0, out);
                 }
             }
-            Strategy::AckAndContinue | Strategy::ClarifyAndContinue => {
+            Strategy::AckAndContinue => {
                 self.pause(t, out);
-                if decision.strategy == Strategy::AckAndContinue {
-                    out.push(Step::Action { t, action: Action::Nod });
-                    speak(Purpose::Acknowledgement, out, &plan);
-                } else {
-                    speak(Purpose::Clarification, out, &plan);
-                }
-                if let Some(say) = &plan.say {
-                    speak_s = say.est_s;
-                }
+                out.push(Step::Action { t, action: Action::Nod });
                 let word = plan.resume_from.unwrap_or(o.said_words);
-                self.resume(t, word, speak_s, out);
+                self.say_then(t, Purpose::Acknowledgement, plan, Then::Resume(word), out);
+            }
+            Strategy::ClarifyAndContinue => {
+                self.pause(t, out);
+                let word = plan.resume_from.unwrap_or(o.said_words);
+                self.say_then(t, Purpose::Clarification, plan, Then::Resume(word), out);
             }
             Strategy::AckAndWrapUp => {
                 self.pause(t, out);
-                speak(Purpose::WrapUp, out, &plan);
                 self.end_turn_spoken(o.said_words);
-                out.push(Step::Action { t, action: Action::Yield });
+                self.say_then(t, Purpose::WrapUp, plan, Then::Yield, out);
             }
             Strategy::YieldImmediately => {
                 self.pause(t, out);
                 self.end_turn_spoken(o.said_words);
                 out.push(Step::Action { t, action: Action::Yield });
-                speak(Purpose::NewResponse, out, &plan);
+                self.say_then(t, Purpose::NewResponse, plan, Then::Nothing, out);
             }
         }
         if !text.trim().is_empty() && decision.strategy.ends_turn() {
             self.history.push(Turn { role: crate::classify::Role::User, text: text.to_string() });
+        }
+    }
+
+    /// Says the plan's text, then resumes or yields. With an LLM and a request for a better
+    /// text, asks it first (the robot stays paused) and falls back to the template past
+    /// `reply_deadline_ms` or on a refused reply.
+    fn say_then(&mut self, t: f64, purpose: Purpose, plan: crate::respond::Plan, then: Then, out: &mut Vec<Step>) {
+        let Some(template) = plan.say else {
+            return self.then(t, 0.0, then, out);
+        };
+        match (self.llm.clone(), plan.llm_request) {
+            (Some(client), Some(request)) => {
+                let deadline = std::time::Duration::from_millis(self.config.reply_deadline_ms);
+                let pending = Pending::spawn(deadline, None, move || {
+                    crate::llm::ask_reply(&client, &request, deadline).ok().map(Some)
+                });
+                self.waiting = Some(Waiting::Reply { purpose, template, pending, then });
+            }
+            (_, request) => self.speak_then(t, purpose, template, false, request, then, out),
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn speak_then(
+        &mut self,
+        t: f64,
+        purpose: Purpose,
+        say: Utterance,
+        from_llm: bool,
+        llm_request: Option<LlmRequest>,
+        then: Then,
+        out: &mut Vec<Step>,
+    ) {
+        let est_s = say.est_s;
+        out.push(Step::Action {
+            t,
+            action: Action::Speak { text: say.text, purpose, words: say.words, est_s, from_llm, llm_request },
+        });
+        self.then(t, est_s, then, out);
+    }
+
+    fn then(&mut self, t: f64, after_s: f64, then: Then, out: &mut Vec<Step>) {
+        match then {
+            Then::Nothing => {}
+            Then::Resume(word) => self.resume(t, word, after_s, out),
+            Then::Yield => out.push(Step::Action { t, action: Action::Yield }),
         }
     }
 

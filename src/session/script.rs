@@ -142,9 +142,19 @@ enum Voice {
 
 /// Replays `script` with `classifier`; returns the whole timeline.
 pub fn simulate(script: &Script, classifier: Box<dyn Classifier>) -> Result<Vec<TimelineEntry>, ScriptError> {
+    simulate_with_llm(script, classifier, None)
+}
+
+/// Like [`simulate`], with an LLM writing the clarification, wrap-up and new-response texts.
+pub fn simulate_with_llm(
+    script: &Script,
+    classifier: Box<dyn Classifier>,
+    llm: Option<std::sync::Arc<crate::llm::LlmClient>>,
+) -> Result<Vec<TimelineEntry>, ScriptError> {
     script.check().map_err(|reason| ScriptError::Invalid { path: "script".into(), reason })?;
     let rate = script.config.words_per_s;
     let mut session = Session::new(script.config.clone(), classifier);
+    session.set_llm(llm);
     let mut timeline = Vec::new();
     let mut now = 0.0f64;
     for (ti, turn) in script.turns.iter().enumerate() {
@@ -178,11 +188,22 @@ pub fn simulate(script: &Script, classifier: Box<dyn Classifier>) -> Result<Vec<
         let mut busy_until = start; // the robot is saying something (ack, answer, new response)
         let mut feed = |ev: Event, timeline: &mut Vec<TimelineEntry>| -> Result<Vec<Step>, ScriptError> {
             timeline.push(TimelineEntry::Event { kind: "event", event: ev.clone() });
-            let steps = session.handle(ev).map_err(|source| ScriptError::Session {
+            let t = ev.t();
+            let mut steps = session.handle(ev).map_err(|source| ScriptError::Session {
                 path: "script".into(),
                 turn: ti + 1,
                 source,
             })?;
+            if session.waiting() {
+                // replay does not model the LLM's latency: its answer (or the fallback at the
+                // deadline) takes effect at the time of the event that asked for it
+                let more = session.settle(t).map_err(|source| ScriptError::Session {
+                    path: "script".into(),
+                    turn: ti + 1,
+                    source,
+                })?;
+                steps.extend(more);
+            }
             timeline.extend(steps.iter().cloned().map(TimelineEntry::Step));
             Ok(steps)
         };
@@ -276,6 +297,9 @@ impl std::fmt::Display for TimelineEntry {
                     Wakeword { word } => write!(f, "{t:7.2}  DETECT    wakeword {word:?}"),
                     Hold => write!(f, "{t:7.2}  DETECT    user holds the floor: pause to listen"),
                     AsrTimeout => write!(f, "{t:7.2}  DETECT    no final transcript: overlap without words"),
+                    AskedLlm { deadline_ms } => {
+                        write!(f, "{t:7.2}  DETECT    classifier unsure: asked the LLM (deadline {deadline_ms} ms)")
+                    }
                 }
             }
             TimelineEntry::Step(Step::Decided { t, decision }) => {
