@@ -46,7 +46,7 @@ impl Cascade {
 
     /// True when the student's answer `p` would go to the LLM.
     pub fn wants_llm(&self, p: &Probs) -> bool {
-        self.llm.is_some() && p.top().1 < self.threshold
+        self.llm.is_some() && (self.threshold >= 1.0 || p.top().1 < self.threshold)
     }
 }
 

@@ -204,10 +204,8 @@ pub fn label_cases(
     }
     drop(tx);
     let mut latencies = Vec::new();
-    let mut done = summary.from_cache;
     let mut write_error = None;
-    for (_, result) in rx {
-        done += 1;
+    for (done, (_, result)) in (summary.from_cache + 1..).zip(rx) {
         match result {
             Ok(entry) => {
                 let mut line = serde_json::to_vec(&entry).expect("entries serialise");

@@ -233,8 +233,8 @@ impl Responder {
             ("robot_name", &self.robot_name),
             ("context", if turn.context.is_empty() { "(not given)" } else { turn.context }),
             ("history", &format_history(&history)),
-            ("unsaid", &unsaid),
-            ("user_text", turn.user_text),
+            ("unsaid", &prompts::quote(&unsaid)),
+            ("user_text", &prompts::quote(turn.user_text)),
         ])
     }
 }

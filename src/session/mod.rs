@@ -316,7 +316,7 @@ pub struct Session {
 enum Waiting {
     Decision {
         overlap: Overlap,
-        turn: RobotTurn,
+        turn: Box<RobotTurn>,
         text: String,
         history_before: Vec<Turn>,
         partial: crate::pipeline::Decision,
@@ -325,6 +325,7 @@ enum Waiting {
     Reply {
         purpose: Purpose,
         template: Utterance,
+        request: LlmRequest,
         pending: Pending<Option<String>>,
         then: Then,
     },
@@ -426,16 +427,16 @@ impl Session {
                         }
                     }
                 }
-                Waiting::Reply { purpose, template, pending, then } => {
+                Waiting::Reply { purpose, template, request, pending, then } => {
                     let answer = if block { Ok(pending.wait()) } else { pending.poll() };
                     match answer {
-                        Ok((reply, _)) => {
-                            let from_llm = reply.is_some();
-                            let say = reply.map(|r| Utterance::new(r, self.config.words_per_s)).unwrap_or(template);
-                            self.speak_then(t, purpose, say, from_llm, None, then, out);
+                        Ok((Some(reply), _)) => {
+                            let say = Utterance::new(reply, self.config.words_per_s);
+                            self.speak_then(t, purpose, say, true, None, then, out);
                         }
+                        Ok((None, _)) => self.speak_then(t, purpose, template, false, Some(request), then, out),
                         Err(pending) => {
-                            self.waiting = Some(Waiting::Reply { purpose, template, pending, then });
+                            self.waiting = Some(Waiting::Reply { purpose, template, request, pending, then });
                             return;
                         }
                     }
@@ -725,7 +726,7 @@ impl Session {
                 let deadline_ms = pending.time_left().as_millis() as u64;
                 out.push(Step::Detected { t, what: Detected::AskedLlm { deadline_ms } });
                 self.pause(t, out);
-                let turn = self.turn.clone().unwrap_or(turn);
+                let turn = Box::new(self.turn.clone().unwrap_or(turn));
                 self.waiting = Some(Waiting::Decision {
                     overlap: o,
                     turn,
@@ -827,10 +828,11 @@ impl Session {
         match (self.llm.clone(), plan.llm_request) {
             (Some(client), Some(request)) => {
                 let deadline = std::time::Duration::from_millis(self.config.reply_deadline_ms);
+                let asked = request.clone();
                 let pending = Pending::spawn(deadline, None, move || {
-                    crate::llm::ask_reply(&client, &request, deadline).ok().map(Some)
+                    crate::llm::ask_reply(&client, &asked, deadline).ok().map(Some)
                 });
-                self.waiting = Some(Waiting::Reply { purpose, template, pending, then });
+                self.waiting = Some(Waiting::Reply { purpose, template, request, pending, then });
             }
             (_, request) => self.speak_then(t, purpose, template, false, request, then, out),
         }
