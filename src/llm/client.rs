@@ -286,25 +286,26 @@ impl LlmClient {
             let snippet: String = text.chars().take(200).collect();
             return Err(AttemptError::Final(LlmError::Rejected { status, body: snippet }));
         }
-        let completion: Completion = serde_json::from_str(&text)
-            .map_err(|e| AttemptError::Final(LlmError::Protocol(format!("response is not a chat completion: {e}"))))?;
-        let choice = completion
-            .choices
-            .into_iter()
-            .next()
-            .ok_or_else(|| AttemptError::Final(LlmError::Protocol("response has no choices".into())))?;
-        let content = choice
-            .message
-            .content
-            .ok_or_else(|| AttemptError::Final(LlmError::Protocol("the choice has no message content".into())))?;
-        Ok(Attempt::Done(Reply {
-            content,
-            logprobs: choice.logprobs.and_then(|l| l.content),
-            usage: completion.usage.unwrap_or_default(),
-            attempts: 1,
-            latency: Duration::ZERO,
-        }))
+        parse_completion(&text).map(Attempt::Done).map_err(AttemptError::Final)
     }
+}
+
+/// The first choice of a chat-completions response body: its message content, token
+/// log-probabilities and usage. Any other shape is a protocol error.
+pub fn parse_completion(body: &str) -> Result<Reply, LlmError> {
+    let completion: Completion = serde_json::from_str(body)
+        .map_err(|e| LlmError::Protocol(format!("response is not a chat completion: {e}")))?;
+    let choice =
+        completion.choices.into_iter().next().ok_or_else(|| LlmError::Protocol("response has no choices".into()))?;
+    let content =
+        choice.message.content.ok_or_else(|| LlmError::Protocol("the choice has no message content".into()))?;
+    Ok(Reply {
+        content,
+        logprobs: choice.logprobs.and_then(|l| l.content),
+        usage: completion.usage.unwrap_or_default(),
+        attempts: 1,
+        latency: Duration::ZERO,
+    })
 }
 
 enum Attempt {

@@ -11,7 +11,7 @@ mod client;
 pub mod label;
 mod pending;
 
-pub use client::{CallOptions, LlmClient, LlmConfig, Reply, TokenLogprob, TopLogprob, Usage};
+pub use client::{parse_completion, CallOptions, LlmClient, LlmConfig, Reply, TokenLogprob, TopLogprob, Usage};
 pub use pending::Pending;
 
 use crate::classify::{Classifier, ClassifyError, Input, Intent, Probs};
