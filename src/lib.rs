@@ -46,11 +46,13 @@ pub mod classify;
 pub mod data;
 pub mod detect;
 pub mod eval;
+pub mod export;
 pub mod features;
 pub mod pipeline;
 pub mod policy;
 pub mod render;
 pub mod respond;
+pub mod serve;
 pub mod session;
 pub mod train;
 

@@ -166,6 +166,11 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
+        Command::Export { model, format, out } => super::extra::export(&model, &format, &out),
+        Command::Serve { listen, classifier: kind, model } => {
+            let c = classifier(kind, &model)?;
+            super::extra::serve(&listen, c, &model)
+        }
         Command::Simulate { file, json, events, classifier: kind, model } => {
             let script = Script::load(&file).map_err(bad)?;
             let classifier = classifier(kind, &model)?;
@@ -308,7 +313,9 @@ fn render(
 pub fn classifier(kind: ClassifierKind, model: &std::path::Path) -> Result<Box<dyn Classifier>, Failure> {
     Ok(match kind {
         ClassifierKind::Rules => Box::new(RulesClassifier),
-        ClassifierKind::Student => Box::new(bargein::classify::StudentClassifier::load(model).map_err(bad)?),
+        ClassifierKind::Student => {
+            Box::new(bargein::classify::StudentClassifier::open(&model.to_string_lossy()).map_err(bad)?)
+        }
     })
 }
 

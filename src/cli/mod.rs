@@ -2,6 +2,7 @@
 //! (0 success, 2 bad input or usage, 1 internal failure). The library never sees clap.
 
 mod commands;
+mod extra;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
@@ -21,7 +22,8 @@ pub struct Cli {
 pub enum ClassifierKind {
     /// The transparent rule-based classifier.
     Rules,
-    /// The distilled student transformer (--model, default models/default).
+    /// The distilled student transformer (--model: a directory, default models/default, or a
+    /// hub id org/name[@revision]).
     Student,
 }
 
@@ -173,6 +175,28 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Export a model directory for other runtimes (ONNX graph + feature recipe, or a clean
+    /// safetensors copy).
+    Export {
+        /// Student model directory or hub id (org/name[@revision]).
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        #[arg(long, value_parser = ["onnx", "safetensors"])]
+        format: String,
+        /// Output folder (created if needed).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Run a session behind a JSON Lines protocol (events in, actions out); see README.md.
+    Serve {
+        #[command(flatten)]
+        listen: ServeArgs,
+        #[arg(long, value_enum, default_value_t = ClassifierKind::Student)]
+        classifier: ClassifierKind,
+        /// Student model directory or hub id (org/name[@revision]).
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+    },
     /// Replay a scripted conversation and print the timeline.
     Simulate {
         /// Script file (JSON), e.g. data/sessions/desert-survival.json.
@@ -189,6 +213,23 @@ pub enum Command {
         #[arg(long, default_value = "models/default")]
         model: PathBuf,
     },
+}
+
+/// Where `serve` listens.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ServeArgs {
+    /// Listen on this TCP address (e.g. 127.0.0.1:7878; port 0 picks one) instead of stdin/stdout.
+    #[arg(long, conflicts_with = "unix")]
+    pub tcp: Option<String>,
+    /// Listen on this Unix socket path instead of stdin/stdout.
+    #[arg(long)]
+    pub unix: Option<PathBuf>,
+    /// Session settings (JSON file, the `config` object of a session script).
+    #[arg(long)]
+    pub session_config: Option<PathBuf>,
+    /// Longest accepted request line, bytes.
+    #[arg(long, default_value_t = bargein::serve::DEFAULT_MAX_LINE)]
+    pub max_line_bytes: usize,
 }
 
 /// An error with its exit code.

@@ -32,7 +32,7 @@ pub enum LexicalError {
 
 /// Finds `file` for a model given as a local directory, else as a hub repo id
 /// (`org/name` or `org/name@revision`): first the local directory, then the hf-hub cache
-/// (`HF_HOME`, default `~/.cache/huggingface/hub`), then — unless `HF_HUB_OFFLINE=1` — the hub.
+/// (`HF_HUB_CACHE`, else `HF_HOME/hub`, default `~/.cache/huggingface/hub`), then — unless `HF_HUB_OFFLINE=1` — the hub.
 pub fn resolve_file(model: &str, file: &str) -> Result<PathBuf, LexicalError> {
     let local = Path::new(model);
     if local.is_dir() {
@@ -51,23 +51,45 @@ pub fn resolve_file(model: &str, file: &str) -> Result<PathBuf, LexicalError> {
         None => (model.to_string(), "main".to_string()),
     };
     let repo = Repo::with_revision(id.clone(), RepoType::Model, revision);
-    if let Some(p) = hf_hub::Cache::from_env().repo(repo.clone()).get(file) {
+    let cache = hub_cache();
+    if let Some(p) = cache.repo(repo.clone()).get(file) {
         return Ok(p);
+    }
+    // a full commit hash as the revision names a snapshot folder directly (no ref file)
+    if repo.revision().len() == 40 && repo.revision().chars().all(|c| c.is_ascii_hexdigit()) {
+        let p = cache.path().join(repo.folder_name()).join("snapshots").join(repo.revision()).join(file);
+        if p.is_file() {
+            return Ok(p);
+        }
     }
     let offline =
         std::env::var("HF_HUB_OFFLINE").is_ok_and(|v| !v.is_empty() && v != "0" && !v.eq_ignore_ascii_case("false"));
     if offline {
         return Err(LexicalError::NotCached { repo: model.to_string(), file: file.to_string() });
     }
-    let api = hf_hub::api::sync::ApiBuilder::from_env()
-        .with_progress(false)
-        .build()
-        .map_err(|e| LexicalError::Hub { repo: model.to_string(), file: file.to_string(), reason: e.to_string() })?;
+    let mut builder = hf_hub::api::sync::ApiBuilder::from_cache(cache);
+    if let Some(endpoint) = std::env::var("HF_ENDPOINT").ok().filter(|v| !v.is_empty()) {
+        builder = builder.with_endpoint(endpoint);
+    }
+    let api = builder.with_progress(false).build().map_err(|e| LexicalError::Hub {
+        repo: model.to_string(),
+        file: file.to_string(),
+        reason: e.to_string(),
+    })?;
     api.repo(repo).get(file).map_err(|e| LexicalError::Hub {
         repo: model.to_string(),
         file: file.to_string(),
         reason: e.to_string(),
     })
+}
+
+/// The hf-hub cache: `HF_HUB_CACHE` when set (as the Python `huggingface_hub` reads it), else
+/// `HF_HOME/hub`, else `~/.cache/huggingface/hub`.
+pub fn hub_cache() -> hf_hub::Cache {
+    match std::env::var_os("HF_HUB_CACHE").filter(|v| !v.is_empty()) {
+        Some(dir) => hf_hub::Cache::new(PathBuf::from(dir)),
+        None => hf_hub::Cache::from_env(),
+    }
 }
 
 /// Loads `tokenizer.json` of a model (directory or hub id, as [`resolve_file`]) with padding

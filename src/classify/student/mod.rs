@@ -3,6 +3,7 @@
 //! `tokenizer.json`) and calibrated by a temperature fitted on dev.
 
 pub mod fast;
+pub mod hub;
 pub mod inputs;
 pub mod model;
 
@@ -88,6 +89,8 @@ pub enum ModelError {
     Missing { path: PathBuf },
     #[error("{path}: {reason}")]
     Invalid { path: PathBuf, reason: String },
+    #[error("model {model}: {reason}")]
+    Hub { model: String, reason: String },
     #[error("{path}: format_version {found} is newer than this build reads ({FORMAT_VERSION}); upgrade bargein")]
     TooNew { path: PathBuf, found: u32 },
 }
