@@ -25,7 +25,8 @@
 //! At the start of each stream the server sends `{"v":1,"type":"ready","line":0,...}`.
 
 use crate::classify::{Classifier, ClassifyError, Input, Probs};
-use crate::session::{Event, Session, SessionConfig};
+use crate::session::{Event, Session, SessionConfig, Step};
+use serde::Serialize;
 use serde_json::{json, Map, Value};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::sync::Arc;
@@ -125,6 +126,46 @@ fn read_line(r: &mut impl BufRead, max: usize, buf: &mut Vec<u8>) -> std::io::Re
     Ok(Some(Line::Text(std::mem::take(buf))))
 }
 
+/// One reply: a JSON object, or the steps of an event (serialised straight from the
+/// [`Step`]s, so that numbers keep their shortest form, e.g. f32 confidences).
+enum Reply {
+    Plain(Value),
+    Steps { line: u64, id: Option<Value>, steps: Vec<Step> },
+}
+
+impl From<Value> for Reply {
+    fn from(v: Value) -> Reply {
+        Reply::Plain(v)
+    }
+}
+
+#[derive(Serialize)]
+struct StepsOut<'a> {
+    v: u64,
+    line: u64,
+    #[serde(rename = "type")]
+    kind: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    id: Option<&'a Value>,
+    steps: &'a [Step],
+}
+
+impl Reply {
+    fn to_line(&self) -> String {
+        match self {
+            Reply::Plain(v) => v.to_string(),
+            Reply::Steps { line, id, steps } => serde_json::to_string(&StepsOut {
+                v: PROTOCOL_VERSION,
+                line: *line,
+                kind: "steps",
+                id: id.as_ref(),
+                steps,
+            })
+            .expect("steps serialise"),
+        }
+    }
+}
+
 /// The protocol state of one stream.
 pub struct Connection {
     classifier: SharedClassifier,
@@ -147,10 +188,10 @@ impl Connection {
         Connection { classifier, config, session, line: 0 }
     }
 
-    /// The reply to one input line (given as text).
-    pub fn handle_line(&mut self, text: &str) -> Value {
+    /// The reply line (JSON, without the newline) to one input line (given as text).
+    pub fn handle_line(&mut self, text: &str) -> String {
         self.line += 1;
-        self.reply(text)
+        self.reply(text).to_line()
     }
 
     fn too_long(&mut self, len: usize, max: usize) -> Value {
@@ -163,14 +204,14 @@ impl Connection {
         error(self.line, None, "not_utf8", "line is not valid UTF-8")
     }
 
-    fn reply(&mut self, text: &str) -> Value {
+    fn reply(&mut self, text: &str) -> Reply {
         let line = self.line;
         let value: Value = match serde_json::from_str(text) {
             Ok(v) => v,
-            Err(e) => return error(line, None, "bad_json", format!("not JSON: {e}")),
+            Err(e) => return error(line, None, "bad_json", format!("not JSON: {e}")).into(),
         };
         let Value::Object(mut obj) = value else {
-            return error(line, None, "not_an_object", "a request is one JSON object");
+            return error(line, None, "not_an_object", "a request is one JSON object").into();
         };
         let id = obj.remove("id");
         let id = id.as_ref();
@@ -184,6 +225,7 @@ impl Connection {
                     "bad_version",
                     format!("field `v`: this server speaks protocol version {PROTOCOL_VERSION}, got {other}"),
                 )
+                .into()
             }
         }
         let ok = |kind: &str| {
@@ -194,7 +236,7 @@ impl Connection {
             v
         };
         if let Some(op) = obj.remove("op") {
-            return match op.as_str() {
+            return Reply::Plain(match op.as_str() {
                 Some("reset") => {
                     self.session = Session::new(self.config.clone(), Box::new(self.classifier.clone()));
                     ok("reset")
@@ -211,10 +253,10 @@ impl Connection {
                     }
                 }
                 _ => error(line, id, "unknown_op", format!("field `op`: unknown operation {op} (configure, reset)")),
-            };
+            });
         }
         match obj.get("event") {
-            None => return error(line, id, "bad_event", "missing field `event` (or `op`)"),
+            None => return error(line, id, "bad_event", "missing field `event` (or `op`)").into(),
             Some(Value::String(name)) if EVENTS.contains(&name.as_str()) => {}
             Some(other) => {
                 return error(
@@ -223,19 +265,16 @@ impl Connection {
                     "unknown_event",
                     format!("field `event`: unknown event {other} (one of {})", EVENTS.join(", ")),
                 )
+                .into()
             }
         }
         let event: Event = match serde_json::from_value(Value::Object(obj)) {
             Ok(e) => e,
-            Err(e) => return error(line, id, "bad_event", e.to_string()),
+            Err(e) => return error(line, id, "bad_event", e.to_string()).into(),
         };
         match self.session.handle(event) {
-            Ok(steps) => {
-                let mut v = ok("steps");
-                v["steps"] = serde_json::to_value(&steps).expect("steps serialise");
-                v
-            }
-            Err(e) => error(line, id, "session", e.to_string()),
+            Ok(steps) => Reply::Steps { line, id: id.cloned(), steps },
+            Err(e) => error(line, id, "session", e.to_string()).into(),
         }
     }
 }
@@ -265,18 +304,17 @@ pub fn serve_stream<R: Read>(
     loop {
         let reply = match read_line(input, config.max_line, &mut buf).map_err(io("input"))? {
             None => break,
-            Some(Line::TooLong(n)) => conn.too_long(n, config.max_line),
+            Some(Line::TooLong(n)) => conn.too_long(n, config.max_line).to_string(),
             Some(Line::Text(bytes)) => match String::from_utf8(bytes) {
                 Ok(s) if s.trim().is_empty() => {
                     conn.line += 1;
-                    error(conn.line, None, "bad_json", "empty line")
+                    error(conn.line, None, "bad_json", "empty line").to_string()
                 }
                 Ok(s) => conn.handle_line(&s),
-                Err(_) => conn.not_utf8(),
+                Err(_) => conn.not_utf8().to_string(),
             },
         };
-        serde_json::to_writer(&mut out, &reply)
-            .map_err(|e| ServeError::Io { what: "output".into(), source: e.into() })?;
+        out.write_all(reply.as_bytes()).map_err(io("output"))?;
         out.write_all(b"\n").map_err(io("output"))?;
         // flush when the next read may block
         if input.buffer().is_empty() {
@@ -329,6 +367,10 @@ mod tests {
     use super::*;
     use crate::classify::RulesClassifier;
 
+    fn h(c: &mut Connection, line: &str) -> Value {
+        serde_json::from_str(&c.handle_line(line)).unwrap()
+    }
+
     fn conn() -> Connection {
         Connection::new(SharedClassifier(Arc::new(RulesClassifier)), SessionConfig::default())
     }
@@ -337,15 +379,15 @@ mod tests {
     fn events_in_steps_out_and_bad_lines_answered() {
         let mut c = conn();
         let text = "Great! The flashlight is on our list. Next, I suggest a parachute. It can be a shelter.";
-        let r = c.handle_line(&json!({"v":1,"id":"a","event":"robot_turn_started","t":0.0,"text":text}).to_string());
+        let r = h(&mut c, &json!({"v":1,"id":"a","event":"robot_turn_started","t":0.0,"text":text}).to_string());
         assert_eq!(r["type"], "steps", "{r}");
         assert_eq!(r["id"], "a");
         assert_eq!(r["line"], 1);
         assert_eq!(r["steps"].as_array().unwrap().len(), 0);
-        let r = c.handle_line(r#"{"event":"user_speech_started","t":3.6}"#);
+        let r = h(&mut c, r#"{"event":"user_speech_started","t":3.6}"#);
         assert_eq!(r["steps"][0]["type"], "detected", "{r}");
         assert_eq!(r["steps"][0]["detected"], "overlap");
-        let r = c.handle_line(r#"{"event":"asr_partial","t":3.8,"text":"luna"}"#);
+        let r = h(&mut c, r#"{"event":"asr_partial","t":3.8,"text":"luna"}"#);
         let actions: Vec<&str> = r["steps"].as_array().unwrap().iter().filter_map(|s| s["action"].as_str()).collect();
         assert_eq!(actions, ["pause_speech", "yield"], "{r}");
         for (line, code) in [
@@ -359,14 +401,14 @@ mod tests {
             (r#"{"op":"jump"}"#, "unknown_op"),
             (r#"{"op":"configure","config":{"hold_s":"x"}}"#, "bad_config"),
         ] {
-            let r = c.handle_line(line);
+            let r = h(&mut c, line);
             assert_eq!(r["type"], "error", "{line} -> {r}");
             assert_eq!(r["code"], code, "{line} -> {r}");
             assert_eq!(r["v"], 1);
         }
-        assert!(c.handle_line(r#"{"event":"tick"}"#)["message"].as_str().unwrap().contains("missing field `t`"));
+        assert!(h(&mut c, r#"{"event":"tick"}"#)["message"].as_str().unwrap().contains("missing field `t`"));
         // the session is still there and still at t = 3.8
-        let r = c.handle_line(r#"{"event":"tick","t":4.0}"#);
+        let r = h(&mut c, r#"{"event":"tick","t":4.0}"#);
         assert_eq!(r["type"], "steps", "{r}");
         assert_eq!(r["line"], 14);
     }
