@@ -8,7 +8,9 @@
 //! The modules follow the data path:
 //! [`detect`] → [`features`] → [`classify`] → [`policy`] → [`respond`], with [`session`] driving
 //! them in real time. [`pipeline`] makes one offline decision through the same stages; [`data`]
-//! reads and writes case files and [`eval`] scores classifiers on them.
+//! reads and writes case files and [`eval`] scores classifiers on them. [`serve`] puts a session
+//! behind a JSON Lines protocol for hosts in other languages (`bargein serve`), and [`export`]
+//! writes the student as an ONNX graph for other runtimes.
 //!
 //! One decision, offline:
 //!
@@ -58,3 +60,8 @@ pub mod train;
 
 pub use classify::Intent;
 pub use policy::Strategy;
+
+/// The README's Rust examples, run as doc tests.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+pub struct ReadmeDoctests;

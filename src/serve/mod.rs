@@ -23,6 +23,25 @@
 //! event, e.g. time going back; its state is unchanged).
 //!
 //! At the start of each stream the server sends `{"v":1,"type":"ready","line":0,...}`.
+//!
+//! One session, line by line:
+//!
+//! ```
+//! use bargein::classify::RulesClassifier;
+//! use bargein::serve::{Connection, SharedClassifier};
+//! use std::sync::Arc;
+//!
+//! let mut c = Connection::new(SharedClassifier(Arc::new(RulesClassifier)), Default::default());
+//! let text = "Next, I suggest the parachute. It can be a shelter and a signal.";
+//! let start = format!(r#"{{"v":1,"event":"robot_turn_started","t":0,"text":"{text}"}}"#);
+//! assert_eq!(c.handle_line(&start), r#"{"v":1,"line":1,"type":"steps","steps":[]}"#);
+//! c.handle_line(r#"{"v":1,"event":"user_speech_started","t":1.5}"#);
+//! let reply: serde_json::Value = serde_json::from_str(&c.handle_line(r#"{"v":1,"event":"asr_partial","t":1.7,"text":"luna stop"}"#)).unwrap();
+//! let actions: Vec<&str> = reply["steps"].as_array().unwrap().iter().filter_map(|s| s["action"].as_str()).collect();
+//! assert_eq!(actions, ["pause_speech", "yield"]);
+//! let bad: serde_json::Value = serde_json::from_str(&c.handle_line("{oops")).unwrap();
+//! assert_eq!((bad["line"].as_u64(), bad["code"].as_str()), (Some(4), Some("bad_json")));
+//! ```
 
 use crate::classify::{Classifier, ClassifyError, Input, Probs};
 use crate::session::{Event, Session, SessionConfig, Step};
@@ -419,7 +438,7 @@ mod tests {
         let big = format!("{{\"event\":\"tick\",\"t\":1,\"pad\":\"{}\"}}", "x".repeat(5000));
         let mut input = format!("{big}\n");
         input.push_str("{\"event\":\"tick\",\"t\":2}\r\n");
-        input.push_str("\n");
+        input.push('\n');
         input.push_str("{\"event\":\"tick\",\"t\":3}");
         let mut out = Vec::new();
         let mut r = BufReader::with_capacity(64, input.as_bytes());
