@@ -134,6 +134,8 @@ fn onnx_probabilities_match_the_rust_student() {
     let batched = report["batched_max_abs_diff"].as_f64().unwrap();
     assert!(diff <= 1e-4, "ONNX (batch 1) differs from Rust by {diff}");
     assert!(batched <= 1e-4, "ONNX (padded batch) differs from Rust by {batched}");
+    let checker = report["onnx_checker"].as_str().unwrap();
+    assert!(!checker.starts_with("failed"), "onnx.checker: {checker}");
     assert_eq!(report["argmax_agree"], json!(n), "{report}");
     assert_eq!(report["batched_argmax_agree"], json!(n), "{report}");
     std::fs::remove_dir_all(&dir).unwrap();

@@ -244,3 +244,45 @@ fn replay_client_gives_the_same_timeline_as_simulate() {
     assert!(text.starts_with("# Cooking coach"), "{text}");
     assert!(text.contains("DECIDE") && text.contains("ACTION"), "{text}");
 }
+
+#[test]
+fn session_config_file_sets_the_robot_name_and_bad_files_are_named() {
+    let dir = std::env::temp_dir().join(format!("bargein-serve-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("session.json");
+    std::fs::write(&cfg, r#"{"detect": {"robot_names": ["Chef"], "stop_words": ["stop"], "asr_spellings": []}}"#)
+        .unwrap();
+    let run = |args: &[&str], name: &str| -> Vec<String> {
+        let mut child = spawn(args);
+        let mut stdin = child.stdin.take().unwrap();
+        for e in turn_events(0.0, name) {
+            writeln!(stdin, "{e}").unwrap();
+        }
+        drop(stdin);
+        let out = child.wait_with_output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let lines: Vec<Value> =
+            String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        assert_eq!(lines.len(), 11, "ready + one reply per event");
+        lines[1..]
+            .iter()
+            .flat_map(|r| r["steps"].as_array().unwrap().clone())
+            .filter_map(|s| s["detected"].as_str().map(String::from))
+            .collect()
+    };
+    let with_cfg = run(&["--classifier", "rules", "--session-config", cfg.to_str().unwrap()], "chef wait a moment");
+    assert!(with_cfg.contains(&"wakeword".to_string()), "Chef is the robot's name here: {with_cfg:?}");
+    let without = run(&["--classifier", "rules"], "chef wait a moment");
+    assert!(!without.contains(&"wakeword".to_string()), "the default name is Luna: {without:?}");
+
+    std::fs::write(&cfg, r#"{"hold_s": "long"}"#).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_bargein"))
+        .args(["serve", "--classifier", "rules", "--session-config", cfg.to_str().unwrap()])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("session.json") && err.contains("expected f64"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

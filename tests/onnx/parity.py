@@ -4,7 +4,8 @@
 Runs model.onnx in onnxruntime on the inputs that the Rust side wrote (cases.json: token ids,
 type ids, timing features, acoustic tokens or null, and the Rust StudentClassifier's
 probabilities), once per case (batch 1) and once as one padded batch, and writes a JSON report:
-n, n_audio, max_abs_diff, batched_max_abs_diff, argmax_agree, onnxruntime version.
+n, n_audio, max_abs_diff, batched_max_abs_diff, argmax_agree, onnxruntime version, and, when the
+`onnx` package is installed, the result of its model checker (full check, with shape inference).
 
 usage: parity.py MODEL.onnx CASES.json REPORT.json
 Exit status 0 when the report was written (the caller judges the figures), 2 on bad input.
@@ -63,6 +64,15 @@ def main(argv):
     rust = np.array([c["probs"] for c in cases], dtype=np.float64)
     single = np.concatenate([sess.run(["probs"], feeds([c], *args))[0] for c in cases]).astype(np.float64)
     batched = sess.run(["probs"], feeds(cases, *args))[0].astype(np.float64)
+    try:
+        import onnx
+
+        onnx.checker.check_model(onnx.load(model_path), full_check=True)
+        checker = "ok"
+    except ImportError:
+        checker = "onnx not installed"
+    except Exception as e:  # the checker's own error types vary between versions
+        checker = f"failed: {e}"
     report = {
         "n": len(cases),
         "n_audio": sum(c["acoustic"] is not None for c in cases),
@@ -72,6 +82,7 @@ def main(argv):
         "batched_argmax_agree": int(np.sum(np.argmax(batched, 1) == np.argmax(rust, 1))),
         "prob_sum_max_dev": float(np.max(np.abs(single.sum(1) - 1.0))),
         "onnxruntime": ort.__version__,
+        "onnx_checker": checker,
     }
     with open(report_path, "w", encoding="utf-8") as f:
         json.dump(report, f)
