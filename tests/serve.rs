@@ -286,3 +286,19 @@ fn session_config_file_sets_the_robot_name_and_bad_files_are_named() {
     assert!(err.contains("session.json") && err.contains("expected f64"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn latency_client_runs_and_reports_quantiles() {
+    let out = Command::new("python3")
+        .args(["examples/serve_latency.py", "--bargein", env!("CARGO_BIN_EXE_bargein"), "--turns", "5"])
+        .current_dir(root())
+        .output()
+        .expect("python3 runs (install python3)");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["turns"], 5);
+    for k in ["decision_ms", "other_event_ms"] {
+        let (p50, p99) = (v[k]["p50"].as_f64().unwrap(), v[k]["p99"].as_f64().unwrap());
+        assert!(p50 > 0.0 && p99 >= p50, "{k}: {v}");
+    }
+}
