@@ -8,7 +8,9 @@
 //! The modules follow the data path:
 //! [`detect`] → [`features`] → [`classify`] → [`policy`] → [`respond`], with [`session`] driving
 //! them in real time. [`pipeline`] makes one offline decision through the same stages; [`data`]
-//! reads and writes case files and [`eval`] scores classifiers on them.
+//! reads and writes case files and [`eval`] scores classifiers on them. [`serve`] puts a session
+//! behind a JSON Lines protocol for hosts in other languages (`bargein serve`), and [`export`]
+//! writes the student as an ONNX graph for other runtimes.
 //!
 //! One decision, offline:
 //!
@@ -46,14 +48,21 @@ pub mod classify;
 pub mod data;
 pub mod detect;
 pub mod eval;
+pub mod export;
 pub mod features;
 pub mod llm;
 pub mod pipeline;
 pub mod policy;
 pub mod render;
 pub mod respond;
+pub mod serve;
 pub mod session;
 pub mod train;
 
 pub use classify::Intent;
 pub use policy::Strategy;
+
+/// The README's Rust examples, run as doc tests.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+pub struct ReadmeDoctests;

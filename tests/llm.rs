@@ -551,3 +551,29 @@ fn tempdir() -> std::path::PathBuf {
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
+
+#[test]
+fn serve_hands_over_a_late_llm_decision_on_poll() {
+    use bargein::serve::{Connection, SharedClassifier};
+    let server = FakeLlm::start(|_, _| Reply::content("cooperative-clarification").after(Duration::from_millis(100)));
+    let cascade = Cascade::new(Box::new(RulesClassifier), Some(client(&server.url())), 1.0);
+    let mut c = Connection::new(SharedClassifier(Arc::new(cascade)), SessionConfig::default());
+    let mut send = |line: String| -> serde_json::Value { serde_json::from_str(&c.handle_line(&line)).unwrap() };
+    send(format!(r#"{{"event":"robot_turn_started","t":0,"text":"{TURN}"}}"#));
+    send(r#"{"event":"user_speech_started","t":6.0}"#.into());
+    send(r#"{"event":"user_speech_ended","t":6.3}"#.into());
+    let asked = send(r#"{"event":"asr_final","t":6.4,"text":"the parachute?"}"#.into());
+    let steps = asked["steps"].as_array().unwrap();
+    assert_eq!(steps[0]["detected"], "asked-llm", "{asked}");
+    assert_eq!(steps[1]["action"], "pause_speech");
+    std::thread::sleep(Duration::from_millis(300));
+    let done = send(r#"{"v":1,"op":"poll","t":6.8}"#.into());
+    assert_eq!(done["type"], "steps");
+    let steps = done["steps"].as_array().unwrap();
+    let decided = steps.iter().find(|s| s["type"] == "decided").expect("decision");
+    assert_eq!(decided["decided_by"], "llm");
+    assert_eq!(decided["strategy"], "clarify-and-continue");
+    assert!(steps.iter().any(|s| s["action"] == "speak" && s["purpose"] == "clarification"), "{done}");
+    let bad = send(r#"{"op":"poll"}"#.into());
+    assert_eq!(bad["code"], "bad_event");
+}

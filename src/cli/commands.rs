@@ -198,6 +198,11 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
+        Command::Export { model, format, out } => super::extra::export(&model, &format, &out),
+        Command::Serve { listen, classifier: kind, model, llm } => {
+            let (c, _) = classifier_with_llm(kind, &model, &llm)?;
+            super::extra::serve(&listen, c, &model)
+        }
         Command::Simulate { file, json, events, classifier: kind, model, llm } => {
             let script = Script::load(&file).map_err(bad)?;
             let (classifier, _) = classifier_with_llm(kind, &model, &llm)?;
@@ -376,7 +381,7 @@ pub fn classifier_with_llm(
     let deadline = std::time::Duration::from_millis(llm.llm_deadline_ms);
     Ok(match kind {
         ClassifierKind::Rules => (Box::new(RulesClassifier), None),
-        ClassifierKind::Student => (Box::new(StudentClassifier::load(model).map_err(bad)?), None),
+        ClassifierKind::Student => (Box::new(StudentClassifier::open(&model.to_string_lossy()).map_err(bad)?), None),
         ClassifierKind::Llm => {
             let client = llm_client()?.ok_or_else(|| {
                 bad(anyhow!("--classifier llm needs an LLM: set BARGEIN_LLM_URL and BARGEIN_LLM_MODEL"))
@@ -384,7 +389,7 @@ pub fn classifier_with_llm(
             (Box::new(bargein::llm::LlmClassifier::new(client, deadline)), None)
         }
         ClassifierKind::Cascade => {
-            let student = StudentClassifier::load(model).map_err(bad)?;
+            let student = StudentClassifier::open(&model.to_string_lossy()).map_err(bad)?;
             let threshold = llm.fallback_below.unwrap_or(student.config.fallback_below) as f32;
             let client = llm_client()?;
             let mut c = Cascade::new(Box::new(student), client, threshold);
