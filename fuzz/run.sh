@@ -11,7 +11,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 export RUSTC_BOOTSTRAP=1
 mode=${1:-smoke}
-targets=${2:-"case_file llm_response session_events wav_features"}
+targets=${2:-"case_file llm_response session_events serve_line wav_features"}
 if ! cargo fuzz --version >/dev/null 2>&1; then
   echo "cargo-fuzz is missing: cargo install cargo-fuzz --locked" >&2
   exit 1
