@@ -20,6 +20,7 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             said_words,
             remaining,
             context,
+            audio,
             classifier,
             model,
             rules,
@@ -44,7 +45,18 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
                     return Err(bad(anyhow!("--said-words {n} is more than the {total} words of --robot-text")));
                 }
             }
-            let q = Query { context, said_words, remaining_s: remaining, ..Query::new(robot_text, elapsed, user_text) };
+            let acoustic = match &audio {
+                Some(path) => acoustic_of(path)?,
+                None => None,
+            };
+            let speech_found = audio.as_ref().map(|_| acoustic.is_some());
+            let q = Query {
+                context,
+                said_words,
+                remaining_s: remaining,
+                acoustic,
+                ..Query::new(robot_text, elapsed, user_text)
+            };
             let d = decider.decide_with_intent(&q).map_err(super::internal)?;
             let probs = d.probs.expect("decide_with_intent gives probabilities");
             let (intent, confidence) = probs.top();
@@ -59,6 +71,7 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
                     "said_words": d.said_words,
                     "remaining_s": d.remaining_s,
                     "user_words": d.user_words,
+                    "audio_speech_found": speech_found,
                 });
                 println!("{out}");
             } else {
@@ -224,6 +237,14 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             Ok(())
         }
     }
+}
+
+/// The acoustic summary of the speech in a WAV (any rate), or `None` when the VAD finds none.
+fn acoustic_of(path: &std::path::Path) -> Result<Option<bargein::features::summary::AcousticSummary>, Failure> {
+    let audio = bargein::features::audio::read_wav(path).map_err(bad)?;
+    let s16 = bargein::features::audio::resample_to_16k(&audio.samples, audio.rate)
+        .map_err(|e| bad(anyhow!("{}: {e}", path.display())))?;
+    Ok(bargein::pipeline::audio_input(&s16, &Default::default(), None).map(|a| a.summary))
 }
 
 /// What the CLI knows of a cascade it built, for reports.
@@ -432,7 +453,10 @@ pub fn label(
     })
     .map_err(super::internal)?;
     bar.finish_and_clear();
-    write_labelled(out, &labelled).map_err(super::internal)?;
+    // OUT only when every case is labelled: a partial labelling stays in the cache
+    if summary.failed == 0 {
+        write_labelled(out, &labelled).map_err(super::internal)?;
+    }
     if json {
         println!("{}", serde_json::to_string(&summary).map_err(super::internal)?);
     } else {
@@ -465,9 +489,11 @@ pub fn label(
     }
     if summary.failed > 0 {
         return Err(super::internal(anyhow!(
-            "{} of {} cases not labelled (see the failures above); run again to retry them, finished labels are kept",
+            "{} of {} cases not labelled (see the failures above), so {} was not written; run again to retry them, finished labels are kept in {}",
             summary.failed,
-            summary.cases
+            summary.cases,
+            out.display(),
+            opts.cache.display()
         )));
     }
     Ok(())

@@ -92,6 +92,9 @@ pub enum Command {
         /// Short description of the setting.
         #[arg(long, default_value = "")]
         context: String,
+        /// WAV with the user's overlapping speech (any rate; the acoustic tokens of the student).
+        #[arg(long)]
+        audio: Option<PathBuf>,
         #[arg(long, value_enum, default_value_t = ClassifierKind::Student)]
         classifier: ClassifierKind,
         /// Student model directory.
