@@ -271,7 +271,8 @@ fn the_bad_input_catalogue() {
     let mut s = Session::new(SessionConfig::default(), Box::new(RulesClassifier));
     let text = "We need the parachute. It gives shade and it is a signal.";
     s.handle(Event::RobotTurnStarted { t: 1.0, text: text.into(), word_times: None, end_s: None }).unwrap();
-    let lib: Vec<(&str, Event, fn(&SessionError) -> bool)> = vec![
+    type Check = fn(&SessionError) -> bool;
+    let lib: Vec<(&str, Event, Check)> = vec![
         ("time going back", Event::Tick { t: 0.5 }, |e| matches!(e, SessionError::TimeWentBack { .. })),
         ("NaN time", Event::UserSpeechStarted { t: f64::NAN }, |e| matches!(e, SessionError::BadTime { .. })),
         ("infinite time", Event::Tick { t: f64::INFINITY }, |e| matches!(e, SessionError::BadTime { .. })),
