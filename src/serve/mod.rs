@@ -9,7 +9,8 @@
 //! - an event: `{"v":1,"event":"asr_final","t":4.4,"text":"wait"}`, with the fields of
 //!   [`crate::session::Event`] (`robot_turn_started` `t` `text` [`word_times`] [`end_s`],
 //!   `tts_progress` `t` `word`, `user_speech_started` `t`, `user_speech_ended` `t`,
-//!   `asr_partial` `t` `text`, `asr_final` `t` `text`, `robot_turn_finished` `t`, `tick` `t`)
+//!   `asr_partial` `t` `text`, `asr_final` `t` `text`, `robot_turn_finished` `t`, `tick` `t`,
+//!   `audio` `t` `rate` `samples` — microphone chunks, the session's own VAD then finds speech)
 //!   -> `{"v":1,"line":N,"type":"steps","steps":[...]}`, the session's steps (detections,
 //!   decisions, actions; see [`crate::session::Step`]), possibly none.
 //! - `{"v":1,"op":"configure","config":{...}}`: a fresh session with these settings
@@ -61,7 +62,7 @@ pub const PROTOCOL_VERSION: u64 = 1;
 pub const DEFAULT_MAX_LINE: usize = 1 << 20;
 
 /// The event names the protocol knows.
-pub const EVENTS: [&str; 8] = [
+pub const EVENTS: [&str; 9] = [
     "robot_turn_started",
     "tts_progress",
     "user_speech_started",
@@ -70,6 +71,7 @@ pub const EVENTS: [&str; 8] = [
     "asr_final",
     "robot_turn_finished",
     "tick",
+    "audio",
 ];
 
 /// A transport failure (the stream itself broke; bad lines are answered, not errors).

@@ -15,8 +15,10 @@
 //! - The policy decides on the final transcript. If no final comes within `asr_timeout_s` of the
 //!   end of the user's speech, the overlap is treated as one without words.
 
+mod audio;
 mod script;
 
+pub use audio::{AudioFront, SpeechChange};
 pub use script::{simulate, simulate_with_llm, Script, ScriptError, ScriptTurn, ScriptUser, TimelineEntry};
 
 use crate::classify::Answer;
@@ -51,6 +53,8 @@ pub struct SessionConfig {
     /// With an LLM ([`Session::set_llm`]): how long to wait for its clarification, wrap-up or
     /// new-response text before saying the template instead (milliseconds).
     pub reply_deadline_ms: u64,
+    /// The VAD of the microphone path (`audio` events).
+    pub vad: crate::detect::vad::VadConfig,
 }
 
 impl Default for SessionConfig {
@@ -64,6 +68,7 @@ impl Default for SessionConfig {
             seed: 0,
             context: String::new(),
             reply_deadline_ms: 1500,
+            vad: crate::detect::vad::VadConfig::default(),
         }
     }
 }
@@ -109,6 +114,14 @@ pub enum Event {
     Tick {
         t: f64,
     },
+    /// Microphone audio starting at `t`: mono samples in [-1, 1] at `rate` Hz, at most 10 s a
+    /// chunk, chunks contiguous. The session's VAD then finds the user's speech (no need for
+    /// `user_speech_started` / `_ended`) and the classifier gets its acoustic summary.
+    Audio {
+        t: f64,
+        rate: u32,
+        samples: Vec<f32>,
+    },
 }
 
 impl Event {
@@ -121,7 +134,8 @@ impl Event {
             | Event::AsrPartial { t, .. }
             | Event::AsrFinal { t, .. }
             | Event::RobotTurnFinished { t }
-            | Event::Tick { t } => *t,
+            | Event::Tick { t }
+            | Event::Audio { t, .. } => *t,
         }
     }
 }
@@ -243,6 +257,8 @@ pub enum SessionError {
     BadTurn(String),
     #[error("tts_progress: word {word} is past the end of the turn ({words} words)")]
     BadProgress { word: usize, words: usize },
+    #[error("audio: {0}")]
+    BadAudio(String),
 }
 
 #[derive(Debug, Clone)]
@@ -310,6 +326,7 @@ pub struct Session {
     history: Vec<Turn>,
     llm: Option<Arc<LlmClient>>,
     waiting: Option<Waiting>,
+    audio: Option<AudioFront>,
 }
 
 /// Work the session waits for without blocking: the cascade's LLM answer, or an LLM reply.
@@ -358,6 +375,7 @@ impl Session {
             history: Vec::new(),
             llm: None,
             waiting: None,
+            audio: None,
         }
     }
 
@@ -477,6 +495,18 @@ impl Session {
                 }
                 None
             }
+            Event::Audio { samples, rate, .. } => {
+                AudioFront::check(samples, *rate).map_err(SessionError::BadAudio)?;
+                if let Some(front) = &self.audio {
+                    if front.rate() != *rate {
+                        return Err(SessionError::BadAudio(format!(
+                            "rate {rate} Hz after chunks at {} Hz: one rate per session",
+                            front.rate()
+                        )));
+                    }
+                }
+                None
+            }
             _ => None,
         };
         self.poll_into(t, false, &mut out);
@@ -507,38 +537,34 @@ impl Session {
                     turn.anchor_t = t;
                 }
             }
-            Event::UserSpeechStarted { .. } => {
-                match (&self.overlap, self.robot_speaking()) {
-                    (Some(o), _) if !o.decided => {} // the same overlap goes on (the user paused briefly)
-                    (_, true) => {
-                        let turn = self.turn.as_ref().expect("speaking implies a turn");
-                        let said = turn.said_at(t);
-                        let remaining = turn.remaining_at(t, said);
-                        let elapsed = t - turn.start_t;
-                        let detector = &self.decider.detector;
-                        let keep_talking = detector.in_finish_up(remaining) || detector.too_early(elapsed);
-                        self.overlap = Some(Overlap {
-                            onset_t: t,
-                            elapsed_s: elapsed,
-                            said_words: said,
-                            remaining_s: remaining,
-                            speech_ended_t: None,
-                            decided: false,
-                            keep_talking,
-                        });
-                        out.push(Step::Detected {
-                            t,
-                            what: Detected::Overlap { elapsed_s: elapsed, said_words: said, remaining_s: remaining },
-                        });
+            Event::UserSpeechStarted { .. } => self.speech_started(t, t, &mut out),
+            Event::UserSpeechEnded { .. } => self.speech_ended(t, &mut out),
+            Event::Audio { rate, samples, .. } => {
+                let vad = self.config.vad.clone();
+                let front = match self.audio.as_mut() {
+                    Some(f) => f,
+                    None => self.audio.insert(AudioFront::new(t, rate, vad).map_err(SessionError::BadAudio)?),
+                };
+                let changes = front.push(&samples);
+                let mut now = t;
+                for change in changes {
+                    match change {
+                        SpeechChange::Started { t: at } => {
+                            // the VAD confirms an onset a little after it: the overlap dates
+                            // from the onset (not before the turn began), the step from now
+                            let onset = self.turn.as_ref().map_or(at, |tr| at.max(tr.start_t));
+                            now = now.max(at);
+                            self.speech_started(onset, now, &mut out);
+                        }
+                        SpeechChange::Ended { t: at } => {
+                            now = now.max(at);
+                            self.speech_ended(now, &mut out);
+                        }
                     }
-                    _ => out.push(Step::Detected { t, what: Detected::UserTurn }),
                 }
-            }
-            Event::UserSpeechEnded { .. } => {
-                self.check_hold(t, &mut out);
-                if let Some(o) = self.overlap.as_mut() {
-                    o.speech_ended_t = Some(t);
-                }
+                let end = self.audio.as_ref().map_or(now, |f| f.now()).max(now);
+                self.check_hold(end, &mut out);
+                return self.finish(end.max(t), out);
             }
             Event::AsrPartial { text, .. } => {
                 if let Some(o) = self.overlap.as_ref().filter(|o| !o.decided) {
@@ -599,6 +625,42 @@ impl Session {
                 SpeechClock::WordTimes { starts: starts.to_vec(), end }
             }
         })
+    }
+
+    /// User speech that began at `at` (host time), noticed at `t`.
+    fn speech_started(&mut self, at: f64, t: f64, out: &mut Vec<Step>) {
+        match (&self.overlap, self.robot_speaking()) {
+            (Some(o), _) if !o.decided => {} // the same overlap goes on (the user paused briefly)
+            (_, true) => {
+                let turn = self.turn.as_ref().expect("speaking implies a turn");
+                let said = turn.said_at(at);
+                let remaining = turn.remaining_at(at, said);
+                let elapsed = at - turn.start_t;
+                let detector = &self.decider.detector;
+                let keep_talking = detector.in_finish_up(remaining) || detector.too_early(elapsed);
+                self.overlap = Some(Overlap {
+                    onset_t: at,
+                    elapsed_s: elapsed,
+                    said_words: said,
+                    remaining_s: remaining,
+                    speech_ended_t: None,
+                    decided: false,
+                    keep_talking,
+                });
+                out.push(Step::Detected {
+                    t,
+                    what: Detected::Overlap { elapsed_s: elapsed, said_words: said, remaining_s: remaining },
+                });
+            }
+            _ => out.push(Step::Detected { t, what: Detected::UserTurn }),
+        }
+    }
+
+    fn speech_ended(&mut self, t: f64, out: &mut Vec<Step>) {
+        self.check_hold(t, out);
+        if let Some(o) = self.overlap.as_mut() {
+            o.speech_ended_t = Some(t);
+        }
     }
 
     fn finish(&mut self, t: f64, out: Vec<Step>) -> Result<Vec<Step>, SessionError> {
@@ -706,7 +768,7 @@ impl Session {
             said_words: Some(o.said_words),
             remaining_s: Some(o.remaining_s),
             user_text: text.to_string(),
-            acoustic: None,
+            acoustic: self.audio.as_ref().and_then(AudioFront::summary),
         };
         let no_intent = || crate::pipeline::Decision {
             // no intent: treat as a backchannel-free overlap, the robot goes on

@@ -284,6 +284,9 @@ impl std::fmt::Display for TimelineEntry {
                         write!(f, "{t:7.2}  robot     turn finished")
                     }
                     Event::Tick { .. } => write!(f, "{t:7.2}  tick"),
+                    Event::Audio { rate, samples, .. } => {
+                        write!(f, "{t:7.2}  mic       {} samples at {rate} Hz", samples.len())
+                    }
                 }
             }
             TimelineEntry::Step(Step::Detected { t, what }) => {
