@@ -91,14 +91,14 @@ impl AudioFront {
             let i = self.frames_seen;
             self.frames_seen += 1;
             let (_, event) = self.vad.push(f);
-            self.lookback.push_back((i, f.clone()));
+            self.lookback.push_back((i, *f));
             if self.lookback.len() > LOOKBACK {
                 self.lookback.pop_front();
             }
             match event {
                 Some(VadEvent::SpeechStart { frame, .. }) => {
                     self.segment.clear();
-                    self.segment.extend(self.lookback.iter().filter(|(j, _)| *j >= frame).map(|(_, f)| f.clone()));
+                    self.segment.extend(self.lookback.iter().filter(|(j, _)| *j >= frame).map(|(_, f)| *f));
                     self.in_segment = true;
                     changes.push(SpeechChange::Started { t: self.t0 + self.vad.onset_time(frame) });
                 }
@@ -108,7 +108,7 @@ impl AudioFront {
                 }
                 None => {
                     if self.in_segment && self.segment.len() < MAX_SEGMENT_FRAMES {
-                        self.segment.push(f.clone());
+                        self.segment.push(*f);
                     }
                 }
             }
