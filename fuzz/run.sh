@@ -28,7 +28,7 @@ for t in $targets; do
   cargo fuzz run -O --sanitizer none "$t" "corpus/$t" "seeds/$t" -- \
     "${limits[@]}" -timeout=1 -rss_limit_mb=1024 -max_len=65536 -print_final_stats=1 2>&1 |
     grep -E '^(stat::number_of_executed_units|stat::peak_rss_mb|Done|==[0-9]+== ERROR|thread .* panicked|SUMMARY|INFO: Running with)' || true
-  if ls "artifacts/$t"/crash-* "artifacts/$t"/timeout-* "artifacts/$t"/oom-* >/dev/null 2>&1; then
+  if find "artifacts/$t" -maxdepth 1 \( -name 'crash-*' -o -name 'timeout-*' -o -name 'oom-*' \) 2>/dev/null | grep -q .; then
     echo "fuzz target $t found a failing input: see fuzz/artifacts/$t" >&2
     exit 1
   fi
