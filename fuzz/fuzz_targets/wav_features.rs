@@ -2,13 +2,7 @@
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| {
-    let Ok(audio) = bargein::features::audio::decode_wav(data) else { return };
-    assert!(audio.samples.iter().all(|s| s.is_finite()), "decoded samples are finite");
-    // long clips are legal but slow to fuzz: the features of the first 10 s
-    let n = audio.samples.len().min(audio.rate as usize * 10);
-    let Ok(s16) = bargein::features::audio::resample_to_16k(&audio.samples[..n], audio.rate) else { return };
-    if let Some(a) = bargein::pipeline::audio_input(&s16, &Default::default(), None) {
-        assert!(a.onset_s.is_finite() && a.end_s >= a.onset_s);
-    }
-});
+#[path = "../common/wav.rs"]
+mod wav;
+
+fuzz_target!(|data: &[u8]| wav::run(data));
