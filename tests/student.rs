@@ -22,7 +22,11 @@ fn tiny_model(dir: &Path) -> bargein::train::TrainReport {
     std::fs::create_dir_all(dir).unwrap();
     write_cases(dir.join("train.jsonl"), &tr).unwrap();
     write_cases(dir.join("dev.jsonl"), &dv).unwrap();
-    let cfg = TrainConfig {
+    train(&tiny_config(dir), &dir.join("model"), |_| {}).unwrap()
+}
+
+fn tiny_config(dir: &Path) -> TrainConfig {
+    TrainConfig {
         name: "tiny".into(),
         seed: 3,
         train: dir.join("train.jsonl"),
@@ -30,6 +34,7 @@ fn tiny_model(dir: &Path) -> bargein::train::TrainReport {
         audio: vec![],
         tokenizer: root().join("models/minilm-l6-tokenizer"),
         prune_vocab: true,
+        train_vocab: None,
         hidden: 32,
         layers: 1,
         heads: 2,
@@ -49,8 +54,8 @@ fn tiny_model(dir: &Path) -> bargein::train::TrainReport {
         init_embeddings: None,
         dropout: 0.1,
         asr_noise: 0.1,
-    };
-    train(&cfg, &dir.join("model"), |_| {}).unwrap()
+        inputs: Default::default(),
+    }
 }
 
 #[test]
@@ -62,6 +67,7 @@ fn short_training_learns_and_reloads_identically() {
     assert!(last.train_loss < first.train_loss * 0.9, "loss {} -> {}", first.train_loss, last.train_loss);
     let best = report.epochs.iter().map(|e| e.dev_accuracy).fold(0.0, f64::max);
     assert!(best > 0.4, "dev accuracy {best} (chance 0.25)");
+    check_plots(&dir.join("model"), &report);
     // save -> load: the same probabilities as in memory
     let student = StudentClassifier::load(dir.join("model")).unwrap();
     let dev_cases = read_cases(dir.join("dev.jsonl")).unwrap();
@@ -112,6 +118,60 @@ fn short_training_learns_and_reloads_identically() {
     std::fs::write(broken.join("config.json"), "{\"format_version\": 1}").unwrap();
     assert!(err(&broken).contains("config.json"));
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Decodes a PNG: (width, height, RGB pixels).
+fn decode_png(path: &Path) -> (u32, u32, Vec<[u8; 3]>) {
+    let file = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut reader = png::Decoder::new(std::io::BufReader::new(file)).read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    assert_eq!(info.color_type, png::ColorType::Rgb, "{}", path.display());
+    let px = buf[..info.buffer_size()].chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+    (info.width, info.height, px)
+}
+
+/// The learning curves and the dev confusion matrix are PNGs with the curves and cells drawn in;
+/// the redrawn plots (from metrics.json and the saved model, no training) match.
+fn check_plots(model: &Path, report: &bargein::train::TrainReport) {
+    use bargein::train::plots::{cell_colour, ACC_COLOUR, CONFUSION, F1_COLOUR, LEARNING_CURVES, LOSS_COLOUR};
+    let (w, h, px) = decode_png(&model.join(LEARNING_CURVES));
+    assert!(w >= 600 && h >= 300, "{w}x{h}");
+    let count = |px: &[[u8; 3]], c: [u8; 3]| px.iter().filter(|p| **p == c).count();
+    for (name, c) in [("loss", LOSS_COLOUR), ("macro-F1", F1_COLOUR), ("accuracy", ACC_COLOUR)] {
+        let n = count(&px, [c.0, c.1, c.2]);
+        assert!(n > 150, "{name} curve: {n} pixels of its colour");
+    }
+    let not_white = px.iter().filter(|p| **p != [255, 255, 255]).count();
+    assert!(not_white * 20 > px.len(), "learning curves: {not_white} of {} pixels drawn", px.len());
+    // confusion: every cell's colour (share of its row) fills a block of the image
+    let (_, _, px) = decode_png(&model.join(CONFUSION));
+    let m = report.dev_confusion_text;
+    let total: usize = m.iter().flatten().sum();
+    assert!(total > 0);
+    let correct: usize = (0..4).map(|i| m[i][i]).sum();
+    assert!(correct * 4 > total, "dev confusion {m:?} no better than chance");
+    for (r, row) in m.iter().enumerate() {
+        let row_sum: usize = row.iter().sum();
+        for (c, &v) in row.iter().enumerate() {
+            let k = cell_colour(v as f64 / row_sum.max(1) as f64);
+            let n = count(&px, [k.0, k.1, k.2]);
+            assert!(n > 2000, "cell ({r}, {c}) = {v}: {n} pixels of its colour");
+        }
+    }
+    // redrawn without training: the same confusion from the saved model, the same PNG bytes
+    let before: Vec<Vec<u8>> =
+        [LEARNING_CURVES, CONFUSION].iter().map(|f| std::fs::read(model.join(f)).unwrap()).collect();
+    let metrics = serde_json::json!({ "training": report, "eval": {} });
+    std::fs::write(model.join("metrics.json"), serde_json::to_string(&metrics).unwrap()).unwrap();
+    for f in [LEARNING_CURVES, CONFUSION] {
+        std::fs::remove_file(model.join(f)).unwrap();
+    }
+    let cfg = TrainConfig { dev: model.parent().unwrap().join("dev.jsonl"), ..tiny_config(model.parent().unwrap()) };
+    bargein::train::replot(&cfg, model).unwrap();
+    for (f, b) in [LEARNING_CURVES, CONFUSION].iter().zip(&before) {
+        assert!(std::fs::read(model.join(f)).unwrap() == *b, "{f} redrawn differs");
+    }
 }
 
 #[test]

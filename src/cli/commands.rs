@@ -68,14 +68,22 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Eval { data, noise, noise_seed, classifier, model, rules, json } => {
+        Command::Eval { data, noise, noise_seed, audio, classifier, model, rules, json } => {
             let decider = decider(classifier, &model, &rules)?;
             let mut cases = read_cases(&data).map_err(bad)?;
             if !(0.0..=1.0).contains(&noise) {
                 return Err(bad(anyhow!("--noise must be a word error rate in [0, 1], got {noise}")));
             }
             bargein::eval::add_asr_noise(&mut cases, noise, noise_seed);
-            let report = evaluate(&decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", data.display())))?;
+            for m in &audio {
+                if !m.is_file() {
+                    return Err(bad(anyhow!("--audio {}: missing file", m.display())));
+                }
+            }
+            let summaries =
+                if audio.is_empty() { None } else { Some(bargein::train::load_audio(&audio).map_err(bad)?) };
+            let report = bargein::eval::evaluate_with_audio(&decider, &cases, summaries.as_ref())
+                .map_err(|e| bad(anyhow!("{}: {e}", data.display())))?;
             if json {
                 println!("{}", serde_json::to_string(&report).map_err(super::internal)?);
             } else {
@@ -100,7 +108,13 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Train { config, out } => train(&config, &out),
+        Command::Train { config, out, plots_only: true } => {
+            let cfg = bargein::train::TrainConfig::load(&config).map_err(bad)?;
+            let plots = bargein::train::replot(&cfg, &out).map_err(bad)?;
+            report_plots(&plots);
+            Ok(())
+        }
+        Command::Train { config, out, plots_only: false } => train(&config, &out),
         Command::Render { data, out, seed, limit, threads, negatives, negative_seconds, negative_snr } => {
             render(&data, &out, seed, limit, threads, negatives, negative_seconds, negative_snr)
         }
@@ -346,6 +360,13 @@ pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Fail
         other => super::internal(other),
     })?;
     bar.finish_and_clear();
+    report_plots(&bargein::train::plots::Plots {
+        files: [bargein::train::plots::LEARNING_CURVES, bargein::train::plots::CONFUSION]
+            .iter()
+            .map(|f| out.join(f))
+            .collect(),
+        font: bargein::train::plots::font_path(),
+    });
     // evaluate the saved model on the report sets
     let student = bargein::classify::StudentClassifier::load(out).map_err(super::internal)?;
     let decider = Decider::new(Box::new(student));
@@ -386,4 +407,15 @@ pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Fail
         out.display()
     );
     Ok(())
+}
+
+fn report_plots(plots: &bargein::train::plots::Plots) {
+    let files: Vec<String> = plots.files.iter().map(|f| f.display().to_string()).collect();
+    println!("plots: {}", files.join(", "));
+    if plots.font.is_none() {
+        eprintln!(
+            "bargein: note: no TrueType font found (BARGEIN_FONT or e.g. {}): the plots have no text",
+            bargein::train::plots::FONT_PATHS[0]
+        );
+    }
 }

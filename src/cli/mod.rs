@@ -94,6 +94,10 @@ pub enum Command {
         noise: f64,
         #[arg(long, default_value_t = 1)]
         noise_seed: u64,
+        /// Render manifest(s) (`rendered.jsonl` from `bargein render`): the classifier gets the
+        /// acoustic summary of each case found there (text only without).
+        #[arg(long)]
+        audio: Vec<PathBuf>,
         #[arg(long, value_enum, default_value_t = ClassifierKind::Student)]
         classifier: ClassifierKind,
         /// Student model directory.
@@ -111,6 +115,10 @@ pub enum Command {
         config: PathBuf,
         #[arg(long, default_value = "models/default")]
         out: PathBuf,
+        /// Do not train: redraw the plots of the trained model in --out (learning curves from its
+        /// metrics.json, dev confusion from the saved model).
+        #[arg(long)]
+        plots_only: bool,
     },
     /// Synthesise the user utterances of a case file as WAVs (espeak-ng), with robot crosstalk
     /// and noise, and record the true speech onsets.

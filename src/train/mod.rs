@@ -7,10 +7,11 @@
 //! it, so the same seed gives the same model on the same machine. At the end the temperature is
 //! fitted on dev (NLL) and the model directory is written atomically.
 
+pub mod plots;
 pub mod vocab;
 
 use crate::classify::student::{
-    make_batch, model_input, ModelConfig, ModelInput, Student, StudentConfig, FORMAT_VERSION,
+    make_batch, model_input_with, InputConfig, ModelConfig, ModelInput, Student, StudentConfig, FORMAT_VERSION,
 };
 use crate::classify::Intent;
 use crate::data::{atomic_write, read_cases, Case};
@@ -54,6 +55,11 @@ pub struct TrainConfig {
     pub tokenizer: PathBuf,
     #[serde(default = "yes")]
     pub prune_vocab: bool,
+    /// Train a WordPiece vocabulary of at most this many pieces on the training texts instead
+    /// of using the base tokenizer's (which then gives only the normaliser and pre-tokeniser);
+    /// not with `init_embeddings`.
+    #[serde(default)]
+    pub train_vocab: Option<usize>,
     pub hidden: usize,
     pub layers: usize,
     pub heads: usize,
@@ -87,6 +93,10 @@ pub struct TrainConfig {
     /// examples (a seeded noisy copy of each; 0 disables).
     #[serde(default)]
     pub asr_noise: f64,
+    /// The parts of the interruption the model sees (`[inputs]`: `user_words`, `unsaid_words`,
+    /// `timing`; all on by default), for ablations; written into `config.json`.
+    #[serde(default)]
+    pub inputs: InputConfig,
 }
 
 fn yes() -> bool {
@@ -134,6 +144,12 @@ pub struct TrainReport {
     /// Calibrated probabilities of the first dev cases (text only), computed in memory before
     /// saving: a saved and reloaded model must give the same.
     pub dev_sample_probs: Vec<[f32; 4]>,
+    /// Dev confusion of the selected model (argmax, rows = true label), text only.
+    #[serde(default)]
+    pub dev_confusion_text: plots::Confusion,
+    /// The same with the acoustic tokens, where dev has rendered audio.
+    #[serde(default)]
+    pub dev_confusion_audio: Option<plots::Confusion>,
 }
 
 /// Acoustic summaries by case id, from render manifests.
@@ -179,10 +195,20 @@ pub fn case_input(
     case: &Case,
     acoustic: Option<&AcousticSummary>,
 ) -> Result<ModelInput, TrainError> {
+    case_input_with(enc, case, acoustic, &InputConfig::default())
+}
+
+/// [`case_input`] with some parts of the input switched off.
+pub fn case_input_with(
+    enc: &LexicalEncoder,
+    case: &Case,
+    acoustic: Option<&AcousticSummary>,
+    parts: &InputConfig,
+) -> Result<ModelInput, TrainError> {
     let words = robot_words(&case.robot_text);
     let mut q = crate::pipeline::Query::from_case(case);
     q.acoustic = acoustic.cloned();
-    model_input(enc, &q.input(&words, case.said(), case.remaining()))
+    model_input_with(enc, &q.input(&words, case.said(), case.remaining()), parts)
         .map_err(|e| TrainError::Other(format!("{}: {e}", case.id)))
 }
 
@@ -291,6 +317,15 @@ fn scores(probs: &[[f32; 4]], labels: &[Intent]) -> (f64, f64) {
     (t.macro_f1(), t.accuracy())
 }
 
+/// Confusion matrix (rows = true label) of the argmax of `probs`.
+pub fn confusion_of(probs: &[[f32; 4]], labels: &[Intent]) -> plots::Confusion {
+    let mut m = [[0usize; 4]; 4];
+    for (p, l) in probs.iter().zip(labels) {
+        m[l.index()][crate::classify::Probs(*p).top().0.index()] += 1;
+    }
+    m
+}
+
 fn softmax_t(l: &[f32; 4], t: f64) -> [f64; 4] {
     let m = l.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
     let e = l.map(|x| ((x as f64 - m) / t).exp());
@@ -334,7 +369,19 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
     let base_path = cfg.tokenizer.join("tokenizer.json");
     let base_json = std::fs::read_to_string(&base_path)
         .map_err(|e| TrainError::Config { path: base_path.clone(), reason: e.to_string() })?;
-    let (tok_json, kept_ids) = if cfg.prune_vocab {
+    if cfg.train_vocab.is_some() && cfg.init_embeddings.is_some() {
+        return Err(TrainError::Other(
+            "train_vocab and init_embeddings together: pretrained embeddings need the pretrained vocabulary".into(),
+        ));
+    }
+    let (tok_json, kept_ids) = if let Some(size) = cfg.train_vocab {
+        let mut texts: Vec<String> = Vec::new();
+        for c in &train_cases {
+            texts.push(c.robot_text.clone());
+            texts.push(c.user_text.clone());
+        }
+        (vocab::train_wordpiece(&base_json, &texts, size).map_err(TrainError::Other)?, Vec::new())
+    } else if cfg.prune_vocab {
         let mut texts: Vec<String> = Vec::new();
         for c in &train_cases {
             texts.push(c.robot_text.clone());
@@ -358,9 +405,9 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
     let mut train_text = Vec::with_capacity(train_cases.len());
     let mut train_audio: Vec<Option<ModelInput>> = Vec::with_capacity(train_cases.len());
     for c in &train_cases {
-        train_text.push(case_input(&enc, c, None)?);
+        train_text.push(case_input_with(&enc, c, None, &cfg.inputs)?);
         train_audio.push(match audio.get(&c.id) {
-            Some(a) => Some(case_input(&enc, c, Some(a))?),
+            Some(a) => Some(case_input_with(&enc, c, Some(a), &cfg.inputs)?),
             None => None,
         });
     }
@@ -368,21 +415,23 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
     let (noisy_text, noisy_audio) = if cfg.asr_noise > 0.0 {
         let mut noisy_cases = train_cases.clone();
         crate::eval::add_asr_noise(&mut noisy_cases, cfg.asr_noise, cfg.seed);
-        let text: Vec<ModelInput> = noisy_cases.iter().map(|c| case_input(&enc, c, None)).collect::<Result<_, _>>()?;
+        let text: Vec<ModelInput> =
+            noisy_cases.iter().map(|c| case_input_with(&enc, c, None, &cfg.inputs)).collect::<Result<_, _>>()?;
         let audio: Vec<Option<ModelInput>> = noisy_cases
             .iter()
-            .map(|c| audio.get(&c.id).map(|a| case_input(&enc, c, Some(a))).transpose())
+            .map(|c| audio.get(&c.id).map(|a| case_input_with(&enc, c, Some(a), &cfg.inputs)).transpose())
             .collect::<Result<_, _>>()?;
         (Some(text), Some(audio))
     } else {
         (None, None)
     };
-    let dev_text: Vec<ModelInput> = dev_cases.iter().map(|c| case_input(&enc, c, None)).collect::<Result<_, _>>()?;
+    let dev_text: Vec<ModelInput> =
+        dev_cases.iter().map(|c| case_input_with(&enc, c, None, &cfg.inputs)).collect::<Result<_, _>>()?;
     let dev_audio: Vec<ModelInput> = dev_cases
         .iter()
         .zip(&dev_text)
         .map(|(c, t)| match audio.get(&c.id) {
-            Some(a) => case_input(&enc, c, Some(a)),
+            Some(a) => case_input_with(&enc, c, Some(a), &cfg.inputs),
             None => Ok(t.clone()),
         })
         .collect::<Result<_, _>>()?;
@@ -546,8 +595,18 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
     }
     let sample: Vec<&ModelInput> = dev_text.iter().take(8).collect();
     let dev_sample_probs = predict(&model, &sample, enc.pad, (best_t * 100.0).round() / 100.0)?;
+    let dev_refs: Vec<&ModelInput> = dev_text.iter().collect();
+    let dev_confusion_text = confusion_of(&predict(&model, &dev_refs, enc.pad, 1.0)?, &dev_labels);
+    let dev_confusion_audio = if dev_cases.iter().any(|c| audio.contains_key(&c.id)) {
+        let refs: Vec<&ModelInput> = dev_audio.iter().collect();
+        Some(confusion_of(&predict(&model, &refs, enc.pad, 1.0)?, &dev_labels))
+    } else {
+        None
+    };
     let report = TrainReport {
         dev_sample_probs,
+        dev_confusion_text,
+        dev_confusion_audio,
         name: cfg.name.clone(),
         best_epoch,
         epochs: logs,
@@ -573,12 +632,21 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         fallback_below: cfg.fallback_below,
         labels: Intent::ALL.iter().map(|i| i.as_str().to_string()).collect(),
         features: Default::default(),
+        inputs: cfg.inputs,
     };
     let tmp = out.join(".model.safetensors.tmp");
     varmap.save(&tmp)?;
     std::fs::rename(&tmp, out.join("model.safetensors")).map_err(|e| TrainError::Other(e.to_string()))?;
     atomic_write(out.join("config.json"), serde_json::to_string_pretty(&scfg).expect("config serialises").as_bytes())?;
     atomic_write(out.join("tokenizer.json"), tok_json.as_bytes())?;
+    plots::write_plots(
+        out,
+        &report.name,
+        &report.epochs,
+        report.best_epoch,
+        &report.dev_confusion_text,
+        report.dev_confusion_audio.as_ref(),
+    )?;
     Ok(report)
 }
 
@@ -610,18 +678,44 @@ pub fn model_card(
     s.push_str("## Model\n\n");
     s.push_str(&format!(
         "Pre-norm transformer encoder in candle: hidden {}, {} layers, {} heads, FFN {}, {} parameters; vocabulary {} \
-         WordPiece tokens (the all-MiniLM-L6-v2 uncased vocabulary pruned to the pieces the training data uses, plus \
-         every ASCII character piece); at most {} word tokens (`[CLS] user [SEP] said tail [SEP] unsaid head [SEP]`), \
-         one timing token, four acoustic tokens (masked without audio). Trained from scratch (seeded initialisation). \
-         Probabilities are calibrated with temperature {:.2} fitted on dev.\n\n",
+         WordPiece tokens ({}); at most {} word tokens (`[CLS] user [SEP] said tail [SEP] unsaid head [SEP]`), one \
+         timing token, four acoustic tokens (masked without audio). {} Probabilities are calibrated with temperature \
+         {:.2} fitted on dev.{}\n\n",
         cfg.hidden,
         cfg.layers,
         cfg.heads,
         cfg.ffn,
         report.parameters,
         report.vocab_size,
+        if cfg.train_vocab.is_some() {
+            "trained on the training texts with the tokenizers WordPiece trainer, plus every ASCII character piece"
+        } else if cfg.prune_vocab {
+            "the all-MiniLM-L6-v2 uncased vocabulary pruned to the pieces the training data uses, plus every ASCII \
+             character piece"
+        } else {
+            "the base tokenizer's vocabulary"
+        },
         cfg.lexical.max_len,
-        report.temperature
+        match &cfg.init_embeddings {
+            Some(p) => format!(
+                "Token embeddings initialised from the pretrained word embeddings in `{}` (rows of the kept \
+                 vocabulary, a fixed seeded random projection to the model width), everything else from a seeded \
+                 initialisation.",
+                p.display()
+            ),
+            None => "Trained from scratch (seeded initialisation).".to_string(),
+        },
+        report.temperature,
+        if cfg.inputs.is_full() {
+            String::new()
+        } else {
+            format!(
+                " Ablation inputs: user words {}, unsaid words {}, robot timing {}.",
+                if cfg.inputs.user_words { "on" } else { "off" },
+                if cfg.inputs.unsaid_words { "on" } else { "off" },
+                if cfg.inputs.timing { "on" } else { "off" }
+            )
+        }
     ));
     s.push_str("## Data and teachers\n\n");
     s.push_str(&format!(
@@ -663,6 +757,14 @@ pub fn model_card(
          (10 bins).\n\n",
         report.dev_nll_before, report.dev_nll_after, report.dev_ece_before, report.dev_ece_after
     ));
+    s.push_str(&format!(
+        "Plots: [`{}`]({}) (train loss, dev macro-F1 and accuracy per epoch) and [`{}`]({}) (dev confusion of the \
+         selected model, text only and text + audio).\n\n",
+        plots::LEARNING_CURVES,
+        plots::LEARNING_CURVES,
+        plots::CONFUSION,
+        plots::CONFUSION
+    ));
     s.push_str("## Evaluation\n\n");
     s.push_str(
         "| set | input | n | accuracy | macro-F1 | policy success | stop precision | stop recall |\n|---|---|---|---|---|---|---|---|\n",
@@ -700,4 +802,60 @@ pub fn model_card(
          balanced across the four intents; deployment priors are far from it (the paper's study: 76% disruptive).\n",
     );
     s
+}
+
+/// Redraws the plots of a trained model directory without training: the learning curves from its
+/// `metrics.json` history, the dev confusion from the saved model on `cfg.dev` (and its audio);
+/// the confusion matrices are added to `metrics.json` too.
+pub fn replot(cfg: &TrainConfig, dir: &Path) -> Result<plots::Plots, TrainError> {
+    let metrics_path = dir.join("metrics.json");
+    let text = std::fs::read_to_string(&metrics_path)
+        .map_err(|e| TrainError::Config { path: metrics_path.clone(), reason: e.to_string() })?;
+    let mut metrics: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| TrainError::Config { path: metrics_path.clone(), reason: e.to_string() })?;
+    let mut report: TrainReport = serde_json::from_value(metrics["training"].clone())
+        .map_err(|e| TrainError::Config { path: metrics_path.clone(), reason: format!("field `training`: {e}") })?;
+    let student = crate::classify::StudentClassifier::load(dir).map_err(|e| TrainError::Other(e.to_string()))?;
+    let dev_cases = read_cases(&cfg.dev)?;
+    let labels: Vec<Intent> = dev_cases
+        .iter()
+        .map(|c| c.label.ok_or_else(|| TrainError::Other(format!("case {} has no label", c.id))))
+        .collect::<Result<_, _>>()?;
+    let audio = load_audio(&cfg.audio)?;
+    let probs_of = |with_audio: bool| -> Result<Vec<[f32; 4]>, TrainError> {
+        let inputs: Vec<ModelInput> = dev_cases
+            .iter()
+            .map(|c| {
+                case_input_with(
+                    &student.encoder,
+                    c,
+                    if with_audio { audio.get(&c.id) } else { None },
+                    &student.config.inputs,
+                )
+            })
+            .collect::<Result<_, _>>()?;
+        let refs: Vec<&ModelInput> = inputs.iter().collect();
+        let mut out = Vec::with_capacity(refs.len());
+        for chunk in refs.chunks(256) {
+            out.extend(student.probs_batch(chunk)?);
+        }
+        Ok(out)
+    };
+    report.dev_confusion_text = confusion_of(&probs_of(false)?, &labels);
+    report.dev_confusion_audio = if dev_cases.iter().any(|c| audio.contains_key(&c.id)) {
+        Some(confusion_of(&probs_of(true)?, &labels))
+    } else {
+        None
+    };
+    metrics["training"]["dev_confusion_text"] = serde_json::json!(report.dev_confusion_text);
+    metrics["training"]["dev_confusion_audio"] = serde_json::json!(report.dev_confusion_audio);
+    atomic_write(&metrics_path, serde_json::to_string_pretty(&metrics).expect("metrics serialise").as_bytes())?;
+    plots::write_plots(
+        dir,
+        &report.name,
+        &report.epochs,
+        report.best_epoch,
+        &report.dev_confusion_text,
+        report.dev_confusion_audio.as_ref(),
+    )
 }

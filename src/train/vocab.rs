@@ -59,3 +59,96 @@ pub fn prune(base_json: &str, texts: &[String]) -> Result<(String, Vec<u32>), St
     Tokenizer::from_str(&text).map_err(|e| format!("pruned tokenizer does not load: {e}"))?;
     Ok((text, kept.into_iter().map(|(_, id)| id).collect()))
 }
+
+/// A WordPiece vocabulary of at most `size` pieces trained on `texts` (the tokenizers trainer),
+/// with the base tokenizer's normaliser and pre-tokeniser, the special tokens first and every
+/// printable ASCII character (alone and as a `##` continuation) added: the `tokenizer.json` text.
+/// The result can exceed `size` by those character pieces.
+pub fn train_wordpiece(base_json: &str, texts: &[String], size: usize) -> Result<String, String> {
+    use tokenizers::models::wordpiece::{WordPiece, WordPieceTrainer};
+    use tokenizers::models::{ModelWrapper, TrainerWrapper};
+    use tokenizers::AddedToken;
+    let mut tok = Tokenizer::from_str(base_json).map_err(|e| e.to_string())?;
+    tok.with_padding(None);
+    tok.with_truncation(None).map_err(|e| e.to_string())?;
+    tok.with_model(ModelWrapper::WordPiece(WordPiece::default()));
+    let specials = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]"];
+    let alphabet: std::collections::HashSet<char> = (' '..='~').filter(|c| !c.is_ascii_uppercase()).collect();
+    let mut trainer: TrainerWrapper = WordPieceTrainer::builder()
+        .vocab_size(size)
+        .min_frequency(1)
+        .show_progress(false)
+        .special_tokens(specials.iter().map(|s| AddedToken::from(*s, true)).collect())
+        .initial_alphabet(alphabet.clone())
+        .build()
+        .into();
+    let normalized: Vec<String> = texts.iter().map(|t| normalize(t)).collect();
+    tok.train(&mut trainer, normalized.iter()).map_err(|e| format!("WordPiece training: {e}"))?;
+    let mut json: Value =
+        serde_json::from_str(&tok.to_string(false).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+    let mut vocab = json["model"]["vocab"].as_object().ok_or("trained tokenizer has no model.vocab")?.clone();
+    // every ASCII character, alone and as a continuation piece, so any word splits into known pieces
+    let mut chars: Vec<char> = alphabet.into_iter().filter(|c| !c.is_whitespace()).collect();
+    chars.sort();
+    for c in chars {
+        for piece in [c.to_string(), format!("##{c}")] {
+            if !vocab.contains_key(&piece) {
+                let id = vocab.len() as u64;
+                vocab.insert(piece, Value::from(id));
+            }
+        }
+    }
+    json["model"]["vocab"] = Value::Object(vocab.clone());
+    // the post-processor's special-token ids follow the trained numbering
+    if let Some(st) = json.get_mut("post_processor").and_then(|pp| pp.get_mut("special_tokens")) {
+        if let Some(st) = st.as_object_mut() {
+            for (name, v) in st.iter_mut() {
+                if let Some(id) = vocab.get(name).cloned() {
+                    v["ids"] = Value::Array(vec![id]);
+                }
+            }
+        }
+    }
+    let text = serde_json::to_string(&json).map_err(|e| e.to_string())?;
+    Tokenizer::from_str(&text).map_err(|e| format!("trained tokenizer does not load: {e}"))?;
+    Ok(text)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn base() -> String {
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/models/minilm-l6-tokenizer/tokenizer.json"))
+            .unwrap()
+    }
+
+    #[test]
+    fn trained_vocabulary_covers_its_corpus_and_any_ascii() {
+        let texts: Vec<String> = [
+            "Could you say that again, please?",
+            "Wait, which platform does the train leave from?",
+            "Yeah, that sounds right to me.",
+            "Stop, I need to ask something about the platform.",
+        ]
+        .iter()
+        .cycle()
+        .take(40)
+        .map(|s| s.to_string())
+        .collect();
+        let json = train_wordpiece(&base(), &texts, 300).unwrap();
+        let tok = Tokenizer::from_str(&json).unwrap();
+        let n = tok.get_vocab_size(true);
+        assert!(n > 100 && n <= 300 + 2 * 95, "{n} pieces");
+        assert_eq!(tok.token_to_id("[PAD]"), Some(0));
+        for s in ["[UNK]", "[CLS]", "[SEP]", "[MASK]"] {
+            assert!(tok.token_to_id(s).is_some(), "{s}");
+        }
+        // corpus words are whole pieces; unseen words split into known pieces, never [UNK]
+        let unk = tok.token_to_id("[UNK]").unwrap();
+        let e = tok.encode("platform", false).unwrap();
+        assert_eq!(e.get_ids().len(), 1, "{:?}", e.get_tokens());
+        let e = tok.encode("zyxwvut qj 42", false).unwrap();
+        assert!(!e.get_ids().contains(&unk), "{:?}", e.get_tokens());
+    }
+}

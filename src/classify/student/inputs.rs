@@ -15,24 +15,66 @@ pub struct ModelInput {
     pub acoustic: Option<[[f32; TOKEN_DIM]; N_TOKENS]>,
 }
 
+/// Which parts of an interruption the model sees (ablations switch them off; kept in
+/// `config.json` so inference builds the inputs the model was trained on).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct InputConfig {
+    /// The user's words (tokens and their count); off: "audio only" (with the acoustic tokens).
+    pub user_words: bool,
+    /// The robot's words it had yet to say (the `unsaid head` segment).
+    pub unsaid_words: bool,
+    /// The robot-side timing features: elapsed, remaining, speaking rate, said fraction (the
+    /// overlap duration and the user's word count stay).
+    pub timing: bool,
+}
+
+impl Default for InputConfig {
+    fn default() -> Self {
+        InputConfig { user_words: true, unsaid_words: true, timing: true }
+    }
+}
+
+impl InputConfig {
+    /// Everything on: the default model's inputs.
+    pub fn is_full(&self) -> bool {
+        *self == InputConfig::default()
+    }
+}
+
+/// Builds the inputs of one interruption with every part on (see [`model_input_with`]).
+pub fn model_input(enc: &LexicalEncoder, input: &Input<'_>) -> Result<ModelInput, LexicalError> {
+    model_input_with(enc, input, &InputConfig::default())
+}
+
 /// Builds the inputs of one interruption. The robot's speaking rate is taken from the words said
 /// and the time elapsed (3 words/s when nothing was said yet); the overlap duration from the
 /// audio when there is some.
-pub fn model_input(enc: &LexicalEncoder, input: &Input<'_>) -> Result<ModelInput, LexicalError> {
+pub fn model_input_with(
+    enc: &LexicalEncoder,
+    input: &Input<'_>,
+    parts: &InputConfig,
+) -> Result<ModelInput, LexicalError> {
     let said = input.said.join(" ");
-    let unsaid = input.unsaid.join(" ");
-    let e = enc.encode(input.user_text, &said, &unsaid)?;
+    let unsaid = if parts.unsaid_words { input.unsaid.join(" ") } else { String::new() };
+    let user = if parts.user_words { input.user_text } else { "" };
+    let e = enc.encode(user, &said, &unsaid)?;
     let n_said = input.said.len();
     let rate = if input.elapsed_s > 0.2 && n_said > 0 { n_said as f64 / input.elapsed_s } else { 3.0 };
-    let timing = timing_features(
+    let mut timing = timing_features(
         input.elapsed_s,
         input.remaining_s,
         input.acoustic.map(|a| a.prosody.duration_s as f64),
-        counted_words(input.user_text),
+        counted_words(user),
         rate,
         n_said,
         n_said + input.unsaid.len(),
     );
+    if !parts.timing {
+        for k in [0, 1, 4, 5] {
+            timing[k] = 0.0;
+        }
+    }
     Ok(ModelInput {
         ids: e.ids,
         type_ids: e.type_ids,

@@ -6,7 +6,7 @@ pub mod fast;
 pub mod inputs;
 pub mod model;
 
-pub use inputs::{model_input, ModelInput};
+pub use inputs::{model_input, model_input_with, InputConfig, ModelInput};
 pub use model::{make_batch, Batch, ModelConfig, Student};
 
 use super::{Classifier, ClassifyError, Input, Intent, Probs};
@@ -79,6 +79,9 @@ pub struct StudentConfig {
     pub fallback_below: f64,
     pub labels: Vec<String>,
     pub features: FeatureRecipe,
+    /// The parts of the interruption the model sees (all, unless an ablation switched some off).
+    #[serde(default)]
+    pub inputs: InputConfig,
 }
 
 /// A model directory that cannot be used.
@@ -175,7 +178,7 @@ impl Classifier for StudentClassifier {
 
     fn classify(&self, input: &Input<'_>) -> Result<Probs, ClassifyError> {
         let fail = |reason: String| ClassifyError::Failed { name: "student".into(), reason };
-        let mi = model_input(&self.encoder, input).map_err(|e| fail(e.to_string()))?;
+        let mi = model_input_with(&self.encoder, input, &self.config.inputs).map_err(|e| fail(e.to_string()))?;
         Ok(Probs(self.fast.probs(&mi, self.config.temperature)))
     }
 }
