@@ -212,3 +212,62 @@ fn shipped_default_scores_as_its_model_card_says() {
     let size: u64 = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().metadata().unwrap().len()).sum();
     assert!(size <= 10 << 20, "models/default is {size} bytes");
 }
+
+/// A small BERT folder in the Hugging Face layout (random weights, the MiniLM tokenizer).
+fn tiny_bert(dir: &Path) {
+    use bargein::train::reference::{BertConfig, MiniLm};
+    std::fs::create_dir_all(dir).unwrap();
+    let tok = root().join("models/minilm-l6-tokenizer/tokenizer.json");
+    let vocab = bargein::features::lexical::load_tokenizer_file(&tok).unwrap().get_vocab_size(true);
+    let cfg = BertConfig {
+        vocab_size: vocab,
+        hidden_size: 32,
+        num_hidden_layers: 2,
+        num_attention_heads: 2,
+        intermediate_size: 64,
+        max_position_embeddings: 64,
+        type_vocab_size: 2,
+        layer_norm_eps: 1e-12,
+    };
+    let varmap = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &candle_core::Device::Cpu);
+    MiniLm::load(vb, &cfg).unwrap();
+    varmap.save(dir.join("model.safetensors")).unwrap();
+    std::fs::write(dir.join("config.json"), serde_json::to_string(&cfg).unwrap()).unwrap();
+    std::fs::copy(tok, dir.join("tokenizer.json")).unwrap();
+}
+
+#[test]
+fn bench_times_the_reference_in_the_same_run_or_says_it_is_absent() {
+    let dir = std::env::temp_dir().join(format!("bargein-bench-ref-{}", std::process::id()));
+    let bert = dir.join("bert");
+    tiny_bert(&bert);
+    let bench = |reference: &Path| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_bargein"))
+            .current_dir(root())
+            .args(["bench", "--json", "--iterations", "20", "--reference-iterations", "10", "--reference"])
+            .arg(reference)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        (v, String::from_utf8_lossy(&out.stderr).to_string())
+    };
+    let (v, _) = bench(&bert);
+    let r = &v["reference_ms"];
+    let (p50, p99) = (r["p50"].as_f64().unwrap(), r["p99"].as_f64().unwrap());
+    assert!(p50 > 0.0 && p99 >= p50, "{r}");
+    let student = v["text_decision_ms"]["p50"].as_f64().unwrap();
+    let speedup = v["speedup_vs_reference"].as_f64().unwrap();
+    assert!((speedup - p50 / student).abs() <= 1e-9 * speedup.max(1.0), "{speedup} vs {p50} / {student}");
+    assert!(v["reference"].as_str().unwrap().contains("pretrained"), "{}", v["reference"]);
+    // absent: said so, and the keys are left out rather than made up
+    std::fs::remove_file(bert.join("model.safetensors")).unwrap();
+    let (v, err) = bench(&bert);
+    for k in ["reference_ms", "speedup_vs_reference", "reference"] {
+        assert!(v.get(k).is_none(), "{k} present without a reference: {v}");
+    }
+    assert!(err.contains("model.safetensors") && err.contains("reference"), "{err}");
+    assert!(v["text_decision_ms"]["p50"].as_f64().unwrap() > 0.0);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -147,7 +147,17 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Bench { audio, data, tokenizer, iterations, classifier: kind, model, json } => {
+        Command::Bench {
+            audio,
+            data,
+            tokenizer,
+            iterations,
+            classifier: kind,
+            model,
+            reference,
+            reference_iterations,
+            json,
+        } => {
             // single thread, as the targets are stated; the pool reads this when it starts
             if std::env::var_os("RAYON_NUM_THREADS").is_none() {
                 std::env::set_var("RAYON_NUM_THREADS", "1");
@@ -158,8 +168,32 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             let tok = bargein::features::lexical::load_tokenizer(&tokenizer).map_err(bad)?;
             let encoder = bargein::features::lexical::LexicalEncoder::new(tok, Default::default()).map_err(bad)?;
             let d = Decider::new(classifier(kind, &model)?);
-            let r = bargein::eval::bench::run(&d, &encoder, &queries, &wav, iterations)
+            let mut r = bargein::eval::bench::run(&d, &encoder, &queries, &wav, iterations)
                 .map_err(|e| bad(anyhow!("{}: {e}", audio.display())))?;
+            let missing: Vec<String> = ["config.json", "model.safetensors", "tokenizer.json"]
+                .iter()
+                .map(|f| reference.join(f))
+                .filter(|p| !p.is_file())
+                .map(|p| p.display().to_string())
+                .collect();
+            if missing.is_empty() {
+                let rc = bargein::train::reference::ReferenceClassifier::load(&reference).map_err(bad)?;
+                let name = format!(
+                    "{} ({})",
+                    reference.display(),
+                    if rc.fine_tuned { "fine-tuned" } else { "pretrained, untrained head: timing only" }
+                );
+                let rd = Decider::new(Box::new(rc));
+                let ms = bargein::eval::bench::time_decisions(&rd, &queries, reference_iterations)
+                    .map_err(|e| super::internal(anyhow!("reference: {e}")))?;
+                r = r.with_reference(name, ms);
+            } else {
+                eprintln!(
+                    "bargein: note: no MiniLM-L6 reference timed ({} missing; training/fetch_minilm.sh fetches it): \
+                     reference_ms and speedup_vs_reference left out",
+                    missing.join(", ")
+                );
+            }
             if json {
                 println!("{}", serde_json::to_string(&r).map_err(super::internal)?);
             } else {
@@ -177,6 +211,10 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
                     println!("  {k:<30} p50 {:.4} ms  p99 {:.4} ms", v.p50, v.p99);
                 }
                 println!("throughput      {:.0} text decisions/s", r.throughput_per_s);
+                if let (Some(name), Some(ms), Some(x)) = (&r.reference, &r.reference_ms, r.speedup_vs_reference) {
+                    println!("reference       p50 {:.4} ms  p99 {:.4} ms  ({name})", ms.p50, ms.p99);
+                    println!("speed-up        {x:.1}x (reference p50 / student text p50)");
+                }
             }
             Ok(())
         }
@@ -328,6 +366,9 @@ pub fn classifier(kind: ClassifierKind, model: &std::path::Path) -> Result<Box<d
 
 pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Failure> {
     use bargein::train::{train, Progress, TrainConfig};
+    if bargein::train::reference::config_kind(config).map_err(bad)? == "minilm-reference" {
+        return train_reference(config, out);
+    }
     use indicatif::{ProgressBar, ProgressStyle};
     let cfg = TrainConfig::load(config).map_err(bad)?;
     let bar = ProgressBar::new(1);
@@ -418,4 +459,75 @@ fn report_plots(plots: &bargein::train::plots::Plots) {
             bargein::train::plots::FONT_PATHS[0]
         );
     }
+}
+
+/// Evaluations of a trained model on the report sets, text only (and with audio where given), with
+/// the in-domain and out-of-domain slices where the cases have a `domain` field.
+fn report_evals(
+    decider: &Decider,
+    report: &[std::path::PathBuf],
+    audio: Option<&std::collections::HashMap<String, bargein::features::summary::AcousticSummary>>,
+) -> Result<serde_json::Map<String, serde_json::Value>, Failure> {
+    let mut evals = serde_json::Map::new();
+    for path in report {
+        if !path.is_file() {
+            eprintln!("bargein: note: {} not found, not reported", path.display());
+            continue;
+        }
+        let cases = read_cases(path).map_err(bad)?;
+        let text = evaluate(decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", path.display())))?;
+        let mut entry = serde_json::json!({ "text": text });
+        if let Some(audio) = audio.filter(|a| cases.iter().any(|c| a.contains_key(&c.id))) {
+            let with =
+                bargein::eval::evaluate_with_audio(decider, &cases, Some(audio)).map_err(|e| bad(anyhow!("{e}")))?;
+            entry["text_audio"] = serde_json::to_value(with).map_err(super::internal)?;
+        }
+        let domain = |c: &bargein::data::Case| c.extra.get("domain").and_then(|d| d.as_str()).map(str::to_string);
+        let mut domains: Vec<String> = cases.iter().filter_map(domain).collect();
+        domains.sort();
+        domains.dedup();
+        if domains.len() > 1 {
+            let mut by = serde_json::Map::new();
+            for d in &domains {
+                let slice: Vec<_> = cases.iter().filter(|c| domain(c).as_deref() == Some(d)).cloned().collect();
+                let r = evaluate(decider, &slice).map_err(|e| bad(anyhow!("{}: {e}", path.display())))?;
+                by.insert(d.clone(), serde_json::json!({ "n": r.n, "macro_f1": r.macro_f1, "accuracy": r.accuracy }));
+            }
+            entry["text_by_domain"] = serde_json::Value::Object(by);
+        }
+        println!("{}: macro-F1 {:.4} text only", path.display(), text.macro_f1);
+        evals.insert(path.display().to_string(), entry);
+    }
+    Ok(evals)
+}
+
+/// `bargein train` with a `kind = "minilm-reference"` config: fine-tunes the MiniLM reference.
+fn train_reference(config: &std::path::Path, out: &std::path::Path) -> Result<(), Failure> {
+    use bargein::train::reference::{train_reference, ReferenceClassifier, ReferenceTrainConfig};
+    let cfg = ReferenceTrainConfig::load(config).map_err(bad)?;
+    let report = train_reference(&cfg, out, |line| eprintln!("{line}")).map_err(|e| match e {
+        bargein::train::TrainError::Config { .. } | bargein::train::TrainError::Data(_) => bad(e),
+        other => super::internal(other),
+    })?;
+    let reference = ReferenceClassifier::load(out).map_err(super::internal)?;
+    let decider = Decider::new(Box::new(reference));
+    let evals = report_evals(&decider, &cfg.report, None)?;
+    let metrics = serde_json::json!({ "training": report, "config": cfg, "eval": evals });
+    bargein::data::atomic_write(
+        out.join("metrics.json"),
+        serde_json::to_string_pretty(&metrics).map_err(super::internal)?.as_bytes(),
+    )
+    .map_err(super::internal)?;
+    println!(
+        "fine-tuned {} in {:.0} s ({} steps{}), temperature {:.2}, dev ECE {:.4} -> {:.4}; wrote {}",
+        report.name,
+        report.seconds,
+        report.steps,
+        if report.stopped_by_time { ", stopped by max_seconds" } else { "" },
+        report.temperature,
+        report.dev_ece_before,
+        report.dev_ece_after,
+        out.display()
+    );
+    Ok(())
 }

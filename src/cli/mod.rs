@@ -178,6 +178,14 @@ pub enum Command {
         /// Student model directory.
         #[arg(long, default_value = "models/default")]
         model: PathBuf,
+        /// The MiniLM-L6 reference timed in the same run: a fine-tuned reference directory
+        /// (`bargein train --config training/minilm-ref.toml`) or the pretrained all-MiniLM-L6-v2
+        /// folder (training/fetch_minilm.sh; same timing); skipped, with a note, when absent.
+        #[arg(long, default_value = "data/cache/all-minilm-l6-v2")]
+        reference: PathBuf,
+        /// Decisions timed for the reference.
+        #[arg(long, default_value_t = 100)]
+        reference_iterations: usize,
         #[arg(long)]
         json: bool,
     },

@@ -27,6 +27,42 @@ pub struct BenchReport {
     pub stages_ms: BTreeMap<&'static str, Percentiles>,
     /// Text decisions per second, one after another on one thread.
     pub throughput_per_s: f64,
+    /// The reference model timed (directory, fine-tuned or pretrained), when it was.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference: Option<String>,
+    /// One text decision of the MiniLM-L6 reference (tokenise + forward + policy), same run.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference_ms: Option<Percentiles>,
+    /// Reference p50 / student text-decision p50.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub speedup_vs_reference: Option<f64>,
+}
+
+impl BenchReport {
+    /// Adds the reference's timing (from [`time_decisions`]) and the speed-up.
+    pub fn with_reference(mut self, name: String, ms: Percentiles) -> BenchReport {
+        self.speedup_vs_reference = Some(ms.p50 / self.text_decision_ms.p50.max(1e-9));
+        self.reference = Some(name);
+        self.reference_ms = Some(ms);
+        self
+    }
+}
+
+/// Latency of `iterations` text decisions (tokenise + classify + policy) on `queries` (cycled),
+/// after 3 warm-up decisions.
+pub fn time_decisions(decider: &Decider, queries: &[Query], iterations: usize) -> Result<Percentiles, String> {
+    if queries.is_empty() {
+        return Err("no queries".into());
+    }
+    let mut v = Vec::with_capacity(iterations);
+    for i in 0..iterations.max(1) + 3 {
+        let (d, t) = time(|| decider.decide(&queries[i % queries.len()]));
+        d.map_err(|e| e.to_string())?;
+        if i >= 3 {
+            v.push(t);
+        }
+    }
+    Ok(stats(&v))
 }
 
 fn stats(v: &[f64]) -> Percentiles {
@@ -121,5 +157,8 @@ pub fn run(
         features_ms: stats(&feats),
         stages_ms: st.iter().map(|(k, v)| (*k, stats(v))).collect(),
         throughput_per_s: throughput,
+        reference: None,
+        reference_ms: None,
+        speedup_vs_reference: None,
     })
 }

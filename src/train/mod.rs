@@ -8,6 +8,7 @@
 //! fitted on dev (NLL) and the model directory is written atomically.
 
 pub mod plots;
+pub mod reference;
 pub mod vocab;
 
 use crate::classify::student::{
