@@ -9,14 +9,23 @@ cd "$(dirname "$0")/.."
 bin=target/release/bargein
 [ -x "$bin" ] || cargo build --release
 audio=data/audio/test/rendered.jsonl
+mkdir -p runs
+# the in-domain and out-of-domain slices of data/test.jsonl (its `domain` field)
+for d in in out; do
+  python3 -c "import json,sys
+for l in open('data/test.jsonl'):
+    if l.strip() and json.loads(l).get('domain') == sys.argv[1]: print(l.rstrip())" "$d" > "runs/test-$d.jsonl"
+done
 eval_model() { # DIR OUTPREFIX [extra eval args]
   local dir=$1 out=$2; shift 2
   nice -n 10 "$bin" eval --data data/test.jsonl --model "$dir" --json "$@" > "$out-text.json"
   nice -n 10 "$bin" eval --data data/test.jsonl --model "$dir" --json --audio "$audio" "$@" > "$out-audio.json"
+  for d in in out; do
+    nice -n 10 "$bin" eval --data "runs/test-$d.jsonl" --model "$dir" --json "$@" > "$out-$d-text.json"
+  done
 }
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=(robustness ablation-no-unsaid ablation-no-timing ablation-audio-only scratch vocab-trained)
-mkdir -p runs
 for name in "${names[@]}"; do
   if [ "$name" = robustness ]; then
     mkdir -p runs/robustness

@@ -412,23 +412,7 @@ pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Fail
     let student = bargein::classify::StudentClassifier::load(out).map_err(super::internal)?;
     let decider = Decider::new(Box::new(student));
     let audio = bargein::train::load_audio(&cfg.audio).map_err(super::internal)?;
-    let mut evals = serde_json::Map::new();
-    for path in &cfg.report {
-        if !path.is_file() {
-            eprintln!("bargein: note: {} not found, not reported", path.display());
-            continue;
-        }
-        let cases = read_cases(path).map_err(bad)?;
-        let text = evaluate(&decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", path.display())))?;
-        let mut entry = serde_json::json!({ "text": text });
-        if cases.iter().any(|c| audio.contains_key(&c.id)) {
-            let with =
-                bargein::eval::evaluate_with_audio(&decider, &cases, Some(&audio)).map_err(|e| bad(anyhow!("{e}")))?;
-            entry["text_audio"] = serde_json::to_value(with).map_err(super::internal)?;
-        }
-        println!("{}: macro-F1 {:.4} text only", path.display(), text.macro_f1);
-        evals.insert(path.display().to_string(), entry);
-    }
+    let evals = report_evals(&decider, &cfg.report, Some(&audio))?;
     let card = bargein::train::model_card(&cfg, &report, &evals);
     bargein::data::atomic_write(out.join("README.md"), card.as_bytes()).map_err(super::internal)?;
     let metrics = serde_json::json!({ "training": report, "eval": evals });

@@ -788,6 +788,19 @@ pub fn model_card(
             ));
         }
     }
+    for (name, e) in evals {
+        if let (Some(i), Some(o)) = (e["text_by_domain"].get("in"), e["text_by_domain"].get("out")) {
+            s.push_str(&format!(
+                "\n`{name}` by `domain` (text only): in-domain (held-out turns of training settings, {} cases) \
+                 macro-F1 {:.4}; out-of-domain (settings never seen in training, {} cases) {:.4}: a {:.1}-point gap.\n",
+                i["n"],
+                f(i, "macro_f1"),
+                o["n"],
+                f(o, "macro_f1"),
+                (f(i, "macro_f1") - f(o, "macro_f1")) * 100.0
+            ));
+        }
+    }
     s.push_str("\nPer setting (text only):\n\n| set | setting | n | macro-F1 |\n|---|---|---|---|\n");
     for (name, e) in evals {
         if let Some(ps) = e["text"]["per_setting"].as_object() {

@@ -448,7 +448,7 @@ pub fn train_reference(
     let check_every = steps_per_epoch.div_ceil(cfg.evals_per_epoch.max(1));
     let mut step = 0usize;
     let mut checks = Vec::new();
-    let mut best: Option<(f64, usize, Vec<(String, Tensor)>)> = None;
+    let mut best: Option<(f64, usize, super::Snapshot)> = None;
     let mut since_best = 0;
     let mut stopped_by_time = false;
     let (mut loss_sum, mut loss_n) = (0.0, 0usize);
