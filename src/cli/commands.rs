@@ -82,14 +82,22 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Eval { data, noise, noise_seed, classifier, model, rules, llm, json } => {
+        Command::Eval { data, noise, noise_seed, audio, classifier, model, rules, llm, json } => {
             let (decider, cascade) = decider(classifier, &model, &rules, &llm)?;
             let mut cases = read_cases(&data).map_err(bad)?;
             if !(0.0..=1.0).contains(&noise) {
                 return Err(bad(anyhow!("--noise must be a word error rate in [0, 1], got {noise}")));
             }
             bargein::eval::add_asr_noise(&mut cases, noise, noise_seed);
-            let report = evaluate(&decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", data.display())))?;
+            for m in &audio {
+                if !m.is_file() {
+                    return Err(bad(anyhow!("--audio {}: missing file", m.display())));
+                }
+            }
+            let summaries =
+                if audio.is_empty() { None } else { Some(bargein::train::load_audio(&audio).map_err(bad)?) };
+            let report = bargein::eval::evaluate_with_audio(&decider, &cases, summaries.as_ref())
+                .map_err(|e| bad(anyhow!("{}: {e}", data.display())))?;
             let cascade = cascade.map(|c| {
                 let (decisions, asked) = c.stats.get();
                 let answered = report.classified_by.get("llm").copied().unwrap_or(0);
@@ -142,7 +150,13 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Train { config, out } => train(&config, &out),
+        Command::Train { config, out, plots_only: true } => {
+            let cfg = bargein::train::TrainConfig::load(&config).map_err(bad)?;
+            let plots = bargein::train::replot(&cfg, &out).map_err(bad)?;
+            report_plots(&plots);
+            Ok(())
+        }
+        Command::Train { config, out, plots_only: false } => train(&config, &out),
         Command::Label { data, out, concurrency, deadline_ms, cache, json } => {
             label(&data, &out, concurrency, deadline_ms, cache, json)
         }
@@ -178,7 +192,17 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Bench { audio, data, tokenizer, iterations, classifier: kind, model, json } => {
+        Command::Bench {
+            audio,
+            data,
+            tokenizer,
+            iterations,
+            classifier: kind,
+            model,
+            reference,
+            reference_iterations,
+            json,
+        } => {
             // single thread, as the targets are stated; the pool reads this when it starts
             if std::env::var_os("RAYON_NUM_THREADS").is_none() {
                 std::env::set_var("RAYON_NUM_THREADS", "1");
@@ -189,8 +213,32 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             let tok = bargein::features::lexical::load_tokenizer(&tokenizer).map_err(bad)?;
             let encoder = bargein::features::lexical::LexicalEncoder::new(tok, Default::default()).map_err(bad)?;
             let d = Decider::new(classifier(kind, &model)?);
-            let r = bargein::eval::bench::run(&d, &encoder, &queries, &wav, iterations)
+            let mut r = bargein::eval::bench::run(&d, &encoder, &queries, &wav, iterations)
                 .map_err(|e| bad(anyhow!("{}: {e}", audio.display())))?;
+            let missing: Vec<String> = ["config.json", "model.safetensors", "tokenizer.json"]
+                .iter()
+                .map(|f| reference.join(f))
+                .filter(|p| !p.is_file())
+                .map(|p| p.display().to_string())
+                .collect();
+            if missing.is_empty() {
+                let rc = bargein::train::reference::ReferenceClassifier::load(&reference).map_err(bad)?;
+                let name = format!(
+                    "{} ({})",
+                    reference.display(),
+                    if rc.fine_tuned { "fine-tuned" } else { "pretrained, untrained head: timing only" }
+                );
+                let rd = Decider::new(Box::new(rc));
+                let ms = bargein::eval::bench::time_decisions(&rd, &queries, reference_iterations)
+                    .map_err(|e| super::internal(anyhow!("reference: {e}")))?;
+                r = r.with_reference(name, ms);
+            } else {
+                eprintln!(
+                    "bargein: note: no MiniLM-L6 reference timed ({} missing; training/fetch_minilm.sh fetches it): \
+                     reference_ms and speedup_vs_reference left out",
+                    missing.join(", ")
+                );
+            }
             if json {
                 println!("{}", serde_json::to_string(&r).map_err(super::internal)?);
             } else {
@@ -208,6 +256,10 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
                     println!("  {k:<30} p50 {:.4} ms  p99 {:.4} ms", v.p50, v.p99);
                 }
                 println!("throughput      {:.0} text decisions/s", r.throughput_per_s);
+                if let (Some(name), Some(ms), Some(x)) = (&r.reference, &r.reference_ms, r.speedup_vs_reference) {
+                    println!("reference       p50 {:.4} ms  p99 {:.4} ms  ({name})", ms.p50, ms.p99);
+                    println!("speed-up        {x:.1}x (reference p50 / student text p50)");
+                }
             }
             Ok(())
         }
@@ -501,6 +553,9 @@ pub fn label(
 
 pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Failure> {
     use bargein::train::{train, Progress, TrainConfig};
+    if bargein::train::reference::config_kind(config).map_err(bad)? == "minilm-reference" {
+        return train_reference(config, out);
+    }
     use indicatif::{ProgressBar, ProgressStyle};
     let cfg = TrainConfig::load(config).map_err(bad)?;
     let bar = ProgressBar::new(1);
@@ -533,27 +588,18 @@ pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Fail
         other => super::internal(other),
     })?;
     bar.finish_and_clear();
+    report_plots(&bargein::train::plots::Plots {
+        files: [bargein::train::plots::LEARNING_CURVES, bargein::train::plots::CONFUSION]
+            .iter()
+            .map(|f| out.join(f))
+            .collect(),
+        font: bargein::train::plots::font_path(),
+    });
     // evaluate the saved model on the report sets
     let student = bargein::classify::StudentClassifier::load(out).map_err(super::internal)?;
     let decider = Decider::new(Box::new(student));
     let audio = bargein::train::load_audio(&cfg.audio).map_err(super::internal)?;
-    let mut evals = serde_json::Map::new();
-    for path in &cfg.report {
-        if !path.is_file() {
-            eprintln!("bargein: note: {} not found, not reported", path.display());
-            continue;
-        }
-        let cases = read_cases(path).map_err(bad)?;
-        let text = evaluate(&decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", path.display())))?;
-        let mut entry = serde_json::json!({ "text": text });
-        if cases.iter().any(|c| audio.contains_key(&c.id)) {
-            let with =
-                bargein::eval::evaluate_with_audio(&decider, &cases, Some(&audio)).map_err(|e| bad(anyhow!("{e}")))?;
-            entry["text_audio"] = serde_json::to_value(with).map_err(super::internal)?;
-        }
-        println!("{}: macro-F1 {:.4} text only", path.display(), text.macro_f1);
-        evals.insert(path.display().to_string(), entry);
-    }
+    let evals = report_evals(&decider, &cfg.report, Some(&audio))?;
     let card = bargein::train::model_card(&cfg, &report, &evals);
     bargein::data::atomic_write(out.join("README.md"), card.as_bytes()).map_err(super::internal)?;
     let metrics = serde_json::json!({ "training": report, "eval": evals });
@@ -567,6 +613,88 @@ pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Fail
         report.name,
         report.seconds,
         report.best_epoch,
+        report.temperature,
+        report.dev_ece_before,
+        report.dev_ece_after,
+        out.display()
+    );
+    Ok(())
+}
+
+fn report_plots(plots: &bargein::train::plots::Plots) {
+    let files: Vec<String> = plots.files.iter().map(|f| f.display().to_string()).collect();
+    println!("plots: {}", files.join(", "));
+    if plots.font.is_none() {
+        eprintln!(
+            "bargein: note: no TrueType font found (BARGEIN_FONT or e.g. {}): the plots have no text",
+            bargein::train::plots::FONT_PATHS[0]
+        );
+    }
+}
+
+/// Evaluations of a trained model on the report sets, text only (and with audio where given), with
+/// the in-domain and out-of-domain slices where the cases have a `domain` field.
+fn report_evals(
+    decider: &Decider,
+    report: &[std::path::PathBuf],
+    audio: Option<&std::collections::HashMap<String, bargein::features::summary::AcousticSummary>>,
+) -> Result<serde_json::Map<String, serde_json::Value>, Failure> {
+    let mut evals = serde_json::Map::new();
+    for path in report {
+        if !path.is_file() {
+            eprintln!("bargein: note: {} not found, not reported", path.display());
+            continue;
+        }
+        let cases = read_cases(path).map_err(bad)?;
+        let text = evaluate(decider, &cases).map_err(|e| bad(anyhow!("{}: {e}", path.display())))?;
+        let mut entry = serde_json::json!({ "text": text });
+        if let Some(audio) = audio.filter(|a| cases.iter().any(|c| a.contains_key(&c.id))) {
+            let with =
+                bargein::eval::evaluate_with_audio(decider, &cases, Some(audio)).map_err(|e| bad(anyhow!("{e}")))?;
+            entry["text_audio"] = serde_json::to_value(with).map_err(super::internal)?;
+        }
+        let domain = |c: &bargein::data::Case| c.extra.get("domain").and_then(|d| d.as_str()).map(str::to_string);
+        let mut domains: Vec<String> = cases.iter().filter_map(domain).collect();
+        domains.sort();
+        domains.dedup();
+        if domains.len() > 1 {
+            let mut by = serde_json::Map::new();
+            for d in &domains {
+                let slice: Vec<_> = cases.iter().filter(|c| domain(c).as_deref() == Some(d)).cloned().collect();
+                let r = evaluate(decider, &slice).map_err(|e| bad(anyhow!("{}: {e}", path.display())))?;
+                by.insert(d.clone(), serde_json::json!({ "n": r.n, "macro_f1": r.macro_f1, "accuracy": r.accuracy }));
+            }
+            entry["text_by_domain"] = serde_json::Value::Object(by);
+        }
+        println!("{}: macro-F1 {:.4} text only", path.display(), text.macro_f1);
+        evals.insert(path.display().to_string(), entry);
+    }
+    Ok(evals)
+}
+
+/// `bargein train` with a `kind = "minilm-reference"` config: fine-tunes the MiniLM reference.
+fn train_reference(config: &std::path::Path, out: &std::path::Path) -> Result<(), Failure> {
+    use bargein::train::reference::{train_reference, ReferenceClassifier, ReferenceTrainConfig};
+    let cfg = ReferenceTrainConfig::load(config).map_err(bad)?;
+    let report = train_reference(&cfg, out, |line| eprintln!("{line}")).map_err(|e| match e {
+        bargein::train::TrainError::Config { .. } | bargein::train::TrainError::Data(_) => bad(e),
+        other => super::internal(other),
+    })?;
+    let reference = ReferenceClassifier::load(out).map_err(super::internal)?;
+    let decider = Decider::new(Box::new(reference));
+    let evals = report_evals(&decider, &cfg.report, None)?;
+    let metrics = serde_json::json!({ "training": report, "config": cfg, "eval": evals });
+    bargein::data::atomic_write(
+        out.join("metrics.json"),
+        serde_json::to_string_pretty(&metrics).map_err(super::internal)?.as_bytes(),
+    )
+    .map_err(super::internal)?;
+    println!(
+        "fine-tuned {} in {:.0} s ({} steps{}), temperature {:.2}, dev ECE {:.4} -> {:.4}; wrote {}",
+        report.name,
+        report.seconds,
+        report.steps,
+        if report.stopped_by_time { ", stopped by max_seconds" } else { "" },
         report.temperature,
         report.dev_ece_before,
         report.dev_ece_after,

@@ -118,6 +118,10 @@ pub enum Command {
         noise: f64,
         #[arg(long, default_value_t = 1)]
         noise_seed: u64,
+        /// Render manifest(s) (`rendered.jsonl` from `bargein render`): the classifier gets the
+        /// acoustic summary of each case found there (text only without).
+        #[arg(long)]
+        audio: Vec<PathBuf>,
         #[arg(long, value_enum, default_value_t = ClassifierKind::Student)]
         classifier: ClassifierKind,
         /// Student model directory.
@@ -137,6 +141,10 @@ pub enum Command {
         config: PathBuf,
         #[arg(long, default_value = "models/default")]
         out: PathBuf,
+        /// Do not train: redraw the plots of the trained model in --out (learning curves from its
+        /// metrics.json, dev confusion from the saved model).
+        #[arg(long)]
+        plots_only: bool,
     },
     /// Synthesise the user utterances of a case file as WAVs (espeak-ng), with robot crosstalk
     /// and noise, and record the true speech onsets.
@@ -196,6 +204,14 @@ pub enum Command {
         /// Student model directory.
         #[arg(long, default_value = "models/default")]
         model: PathBuf,
+        /// The MiniLM-L6 reference timed in the same run: a fine-tuned reference directory
+        /// (`bargein train --config training/minilm-ref.toml`) or the pretrained all-MiniLM-L6-v2
+        /// folder (training/fetch_minilm.sh; same timing); skipped, with a note, when absent.
+        #[arg(long, default_value = "data/cache/all-minilm-l6-v2")]
+        reference: PathBuf,
+        /// Decisions timed for the reference.
+        #[arg(long, default_value_t = 100)]
+        reference_iterations: usize,
         #[arg(long)]
         json: bool,
     },
