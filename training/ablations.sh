@@ -25,7 +25,7 @@ eval_model() { # DIR OUTPREFIX [extra eval args]
   done
 }
 names=("$@")
-[ ${#names[@]} -gt 0 ] || names=(robustness ablation-no-unsaid ablation-no-timing ablation-audio-only scratch vocab-trained)
+[ ${#names[@]} -gt 0 ] || names=(robustness ablation-with-unsaid ablation-no-timing ablation-audio-only scratch vocab-trained)
 for name in "${names[@]}"; do
   if [ "$name" = robustness ]; then
     mkdir -p runs/robustness
