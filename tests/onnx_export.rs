@@ -86,7 +86,7 @@ fn onnx_probabilities_match_the_rust_student() {
     let mut rust_probs = Vec::new();
     for (i, c) in test_cases.iter().step_by(12).take(150).enumerate() {
         let acoustic = (i % 2 == 1).then(|| &summaries[(i / 2) % summaries.len()]);
-        let mi = bargein::train::case_input(&student.encoder, c, acoustic).unwrap();
+        let mi = bargein::train::case_input_with(&student.encoder, c, acoustic, &student.config.inputs).unwrap();
         // what StudentClassifier::classify returns
         let p = student.fast.probs(&mi, student.config.temperature);
         rust_probs.push(p);
@@ -150,7 +150,7 @@ fn safetensors_export_reloads_to_the_same_probabilities() {
     let b = StudentClassifier::load(&out).unwrap();
     assert_eq!(a.config, b.config);
     for c in read_cases(root().join("data/test.jsonl")).unwrap().iter().take(20) {
-        let mi = bargein::train::case_input(&a.encoder, c, None).unwrap();
+        let mi = bargein::train::case_input_with(&a.encoder, c, None, &a.config.inputs).unwrap();
         assert_eq!(a.fast.probs(&mi, a.config.temperature), b.fast.probs(&mi, b.config.temperature));
     }
     std::fs::remove_dir_all(&dir).unwrap();

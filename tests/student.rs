@@ -186,7 +186,7 @@ fn fast_path_matches_the_candle_forward() {
     let mut n = 0;
     for (i, c) in cases.iter().step_by(15).take(120).enumerate() {
         let acoustic = (i % 2 == 1).then_some(&summary);
-        let mi = bargein::train::case_input(&student.encoder, c, acoustic).unwrap();
+        let mi = bargein::train::case_input_with(&student.encoder, c, acoustic, &student.config.inputs).unwrap();
         let reference = student.probs_batch(&[&mi]).unwrap()[0];
         let fast = student.fast.probs(&mi, student.config.temperature);
         for (r, f) in reference.iter().zip(&fast) {
