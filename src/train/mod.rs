@@ -190,6 +190,21 @@ pub fn load_audio(manifests: &[PathBuf]) -> Result<HashMap<String, AcousticSumma
     Ok(results.into_iter().flatten().collect())
 }
 
+/// Class weights of the cross-entropy: inverse label frequency in `cases`, mean 1 (all 1 when
+/// `enabled` is false). Every case must have a label.
+pub(crate) fn class_weights(cases: &[Case], enabled: bool) -> [f32; 4] {
+    if !enabled {
+        return [1.0; 4];
+    }
+    let mut freq = [0f64; 4];
+    for c in cases {
+        freq[c.label.expect("training cases are labelled").index()] += 1.0;
+    }
+    let inv = freq.map(|f| if f > 0.0 { 1.0 / f } else { 0.0 });
+    let mean = inv.iter().sum::<f64>() / 4.0;
+    inv.map(|w| (w / mean) as f32)
+}
+
 /// The model input of a case (text only, or with its acoustic summary).
 pub fn case_input(
     enc: &LexicalEncoder,
@@ -464,18 +479,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         varmap.all_vars(),
         candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: cfg.weight_decay, ..Default::default() },
     )?;
-    // class weights: inverse frequency, mean 1
-    let mut freq = [0f64; 4];
-    for c in &train_cases {
-        freq[c.label.unwrap().index()] += 1.0;
-    }
-    let weights: [f32; 4] = if cfg.class_weighting {
-        let inv = freq.map(|f| if f > 0.0 { 1.0 / f } else { 0.0 });
-        let mean = inv.iter().sum::<f64>() / 4.0;
-        inv.map(|w| (w / mean) as f32)
-    } else {
-        [1.0; 4]
-    };
+    let weights = class_weights(&train_cases, cfg.class_weighting);
     let class_w = Tensor::new(&weights, &dev)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed);
     let mut drop_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xd409);

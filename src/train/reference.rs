@@ -427,17 +427,7 @@ pub fn train_reference(
         trainable,
         candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: cfg.weight_decay, ..Default::default() },
     )?;
-    let mut freq = [0f64; 4];
-    for c in &train_cases {
-        freq[c.label.unwrap().index()] += 1.0;
-    }
-    let weights: [f32; 4] = if cfg.class_weighting {
-        let inv = freq.map(|f| if f > 0.0 { 1.0 / f } else { 0.0 });
-        let mean = inv.iter().sum::<f64>() / 4.0;
-        inv.map(|w| (w / mean) as f32)
-    } else {
-        [1.0; 4]
-    };
+    let weights = super::class_weights(&train_cases, cfg.class_weighting);
     let class_w = Tensor::new(&weights, &Device::Cpu)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed);
     let mut drop_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xd409);
