@@ -39,7 +39,12 @@ fn tiny_config(dir: &Path) -> TrainConfig {
         layers: 1,
         heads: 2,
         ffn: 64,
-        lexical: bargein::features::lexical::LexicalConfig { max_len: 32, max_user: 16, said_share: 0.6 },
+        lexical: bargein::features::lexical::LexicalConfig {
+            max_len: 32,
+            max_user: 16,
+            said_share: 0.6,
+            question_mark: false,
+        },
         epochs: 6,
         batch_size: 16,
         lr: 3e-3,

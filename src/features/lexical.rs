@@ -121,11 +121,17 @@ pub struct LexicalConfig {
     pub max_user: usize,
     /// Share of the robot's budget for the said tail (the rest is the unsaid head).
     pub said_share: f32,
+    /// Keep the user's question mark: when the transcript has a `?`, one `?` token ends the
+    /// user's words. Recognisers that punctuate (Whisper, most cloud ASR) give it from the
+    /// speech's intonation, and it separates a clarification ("the blue one?") from an
+    /// assistance ("the blue one") that have the same words. Off in models from before it
+    /// existed, so their inputs stay what they were trained on.
+    pub question_mark: bool,
 }
 
 impl Default for LexicalConfig {
     fn default() -> Self {
-        LexicalConfig { max_len: 64, max_user: 24, said_share: 0.6 }
+        LexicalConfig { max_len: 64, max_user: 24, said_share: 0.6, question_mark: false }
     }
 }
 
@@ -145,6 +151,8 @@ pub struct LexicalEncoder {
     cls: u32,
     sep: u32,
     pub pad: u32,
+    /// The `?` piece when [`LexicalConfig::question_mark`] is on.
+    question: Option<u32>,
 }
 
 fn special(tok: &Tokenizer, names: &[&str]) -> Result<u32, LexicalError> {
@@ -156,7 +164,8 @@ impl LexicalEncoder {
         let cls = special(&tokenizer, &["[CLS]", "<s>"])?;
         let sep = special(&tokenizer, &["[SEP]", "</s>"])?;
         let pad = special(&tokenizer, &["[PAD]", "<pad>"])?;
-        Ok(LexicalEncoder { tokenizer, config, cls, sep, pad })
+        let question = if config.question_mark { Some(special(&tokenizer, &["?"])?) } else { None };
+        Ok(LexicalEncoder { tokenizer, config, cls, sep, pad, question })
     }
 
     fn piece(&self, text: &str) -> Result<Vec<u32>, LexicalError> {
@@ -174,7 +183,13 @@ impl LexicalEncoder {
         let mut user_ids = self.piece(user)?;
         let user_tokens = user_ids.len();
         let max_user = c.max_user.min(c.max_len.saturating_sub(4));
-        user_ids.truncate(max_user);
+        match self.question.filter(|_| user.contains('?')) {
+            Some(q) if max_user > 0 => {
+                user_ids.truncate(max_user - 1);
+                user_ids.push(q);
+            }
+            _ => user_ids.truncate(max_user),
+        }
         let robot_budget = c.max_len.saturating_sub(4 + user_ids.len());
         let said_ids = self.piece(said)?;
         let unsaid_ids = self.piece(unsaid)?;
@@ -228,6 +243,29 @@ mod tests {
         let words: Vec<String> = a.ids.iter().map(|i| e.tokenizer.id_to_token(*i).unwrap()).collect();
         assert_eq!(words.join(" "), "[CLS] twelve [SEP] it gives twelve square metres [SEP] of shade [SEP]");
         assert_eq!(a.type_ids, [0, 0, 0, 1, 1, 1, 1, 1, 1, 2, 2, 2]);
+    }
+
+    #[test]
+    fn question_mark_ends_the_user_words_when_asked_for() {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/minilm-l6-tokenizer");
+        let tok = load_tokenizer(path.to_str().unwrap()).unwrap();
+        let cfg = LexicalConfig { max_len: 64, max_user: 3, question_mark: true, ..LexicalConfig::default() };
+        let e = LexicalEncoder::new(tok, cfg).unwrap();
+        let words =
+            |x: &Encoded| x.ids.iter().map(|i| e.tokenizer.id_to_token(*i).unwrap()).collect::<Vec<_>>().join(" ");
+        let q = e.encode("The blue one?", "pick a", "colour").unwrap();
+        // the mark survives the user budget (3 tokens): the last word gives way to it
+        assert_eq!(words(&q), "[CLS] the blue ? [SEP] pick a [SEP] colour [SEP]");
+        let plain = e.encode("the blue one", "pick a", "colour").unwrap();
+        assert_eq!(words(&plain), "[CLS] the blue one [SEP] pick a [SEP] colour [SEP]");
+        assert_eq!(q.type_ids[..5], [0, 0, 0, 0, 0]);
+        assert_eq!(q.user_tokens, 3);
+        // a mark anywhere counts once, at the end
+        let mid = e.encode("what? the blue", "pick a", "colour").unwrap();
+        assert_eq!(words(&mid), "[CLS] what the ? [SEP] pick a [SEP] colour [SEP]");
+        // off (every model from before the option): punctuation is dropped as before
+        let off = encoder(64);
+        assert_eq!(off.encode("The blue one?", "", "").unwrap(), off.encode("the blue one", "", "").unwrap());
     }
 
     #[test]

@@ -149,7 +149,11 @@ def build():
         if abs(s - 1) > 1e-6:
             soft[label] = round(soft[label] + 1 - s, 4)
         split = st[c["setting"]]["split"]
-        if split != "test":
+        if split == "train-only":
+            # settings added after the splits were drawn (writers 8-15): all to train, so that
+            # dev and test stay exactly the cases every earlier figure was measured on
+            split = "train"
+        elif split != "test":
             r = h(c["robot_text"]) % 100
             split = "test" if r < 8 else "dev" if r < 18 else "train"
         case = {
