@@ -636,7 +636,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         temperature: report.temperature,
         fallback_below: cfg.fallback_below,
         labels: Intent::ALL.iter().map(|i| i.as_str().to_string()).collect(),
-        features: Default::default(),
+        features: crate::classify::student::FeatureRecipe::for_lexical(&cfg.lexical),
         inputs: cfg.inputs,
     };
     let tmp = out.join(".model.safetensors.tmp");

@@ -67,6 +67,20 @@ impl Default for FeatureRecipe {
     }
 }
 
+impl FeatureRecipe {
+    /// The recipe of a model with this lexical configuration (the text normalisation says
+    /// whether a question mark is kept).
+    pub fn for_lexical(lexical: &LexicalConfig) -> FeatureRecipe {
+        let mut r = FeatureRecipe::default();
+        if lexical.question_mark {
+            r.text_normalisation = "lower case, punctuation dropped, fillers kept (src/features/text.rs); when the \
+                                    user's transcript has a '?', one '?' token ends the user's words"
+                .into();
+        }
+        r
+    }
+}
+
 /// `config.json` of a student model directory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StudentConfig {
