@@ -43,7 +43,7 @@ fn tiny_config(dir: &Path) -> TrainConfig {
             max_len: 32,
             max_user: 16,
             said_share: 0.6,
-            question_mark: false,
+            question_mark: true,
         },
         epochs: 6,
         batch_size: 16,
@@ -59,6 +59,7 @@ fn tiny_config(dir: &Path) -> TrainConfig {
         init_embeddings: None,
         dropout: 0.1,
         asr_noise: 0.1,
+        question_dropout: 0.5,
         inputs: Default::default(),
     }
 }

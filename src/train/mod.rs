@@ -94,6 +94,12 @@ pub struct TrainConfig {
     /// examples (a seeded noisy copy of each; 0 disables).
     #[serde(default)]
     pub asr_noise: f64,
+    /// With `lexical.question_mark`: probability that a training example whose transcript has a
+    /// `?` is shown without it (drawn per example and epoch), so that the model learns the mark
+    /// as evidence for a question without learning its absence as evidence against one (a
+    /// recogniser that does not punctuate never gives it). 0 disables.
+    #[serde(default)]
+    pub question_dropout: f64,
     /// The parts of the interruption the model sees (`[inputs]`: `user_words`, `unsaid_words`,
     /// `timing`; all on by default), for ablations; written into `config.json`.
     #[serde(default)]
@@ -441,6 +447,26 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
     } else {
         (None, None)
     };
+    // the same examples without the question mark, for question_dropout
+    let unmarked: Vec<Option<(ModelInput, Option<ModelInput>)>> =
+        if cfg.question_dropout > 0.0 && cfg.lexical.question_mark {
+            train_cases
+                .iter()
+                .map(|c| {
+                    if !c.user_text.contains('?') {
+                        return Ok(None);
+                    }
+                    let mut plain = c.clone();
+                    plain.user_text = plain.user_text.replace('?', " ");
+                    let text = case_input_with(&enc, &plain, None, &cfg.inputs)?;
+                    let with_audio =
+                        audio.get(&c.id).map(|a| case_input_with(&enc, &plain, Some(a), &cfg.inputs)).transpose()?;
+                    Ok(Some((text, with_audio)))
+                })
+                .collect::<Result<_, TrainError>>()?
+        } else {
+            Vec::new()
+        };
     let dev_text: Vec<ModelInput> =
         dev_cases.iter().map(|c| case_input_with(&enc, c, None, &cfg.inputs)).collect::<Result<_, _>>()?;
     let dev_audio: Vec<ModelInput> = dev_cases
@@ -511,7 +537,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
                     let noisy = noisy_text.is_some() && rng.random_bool(0.5);
                     let (text, with_audio) = match (noisy, &noisy_text, &noisy_audio) {
                         (true, Some(t), Some(a)) => (&t[i], &a[i]),
-                        _ => (&train_text[i], &train_audio[i]),
+                        _ => match unmarked.get(i) {
+                            Some(Some((t, a))) if rng.random_bool(cfg.question_dropout.min(1.0)) => (t, a),
+                            _ => (&train_text[i], &train_audio[i]),
+                        },
                     };
                     match with_audio {
                         Some(a) if rng.random::<f64>() >= cfg.audio_dropout => a,
