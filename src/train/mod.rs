@@ -713,8 +713,8 @@ pub fn model_card(
     s.push_str(&format!(
         "Pre-norm transformer encoder in candle: hidden {}, {} layers, {} heads, FFN {}, {} parameters; vocabulary {} \
          WordPiece tokens ({}); at most {} word tokens (`[CLS] user [SEP] said tail [SEP] unsaid head [SEP]`), one \
-         timing token, four acoustic tokens (masked without audio). {} Probabilities are calibrated with temperature \
-         {:.2} fitted on dev.{}\n\n",
+         timing token, four acoustic tokens (masked without audio).{} {} Probabilities are calibrated with \
+         temperature {:.2} fitted on dev.{}\n\n",
         cfg.hidden,
         cfg.layers,
         cfg.heads,
@@ -730,6 +730,12 @@ pub fn model_card(
             "the base tokenizer's vocabulary"
         },
         cfg.lexical.max_len,
+        if cfg.lexical.question_mark {
+            " A `?` in the user's transcript is kept as one token at the end of the user's words (recognisers \
+             that punctuate give it from the intonation); everything else is lower-cased and unpunctuated."
+        } else {
+            ""
+        },
         match &cfg.init_embeddings {
             Some(p) => format!(
                 "Token embeddings initialised from the pretrained word embeddings in `{}` (rows of the kept \
@@ -754,7 +760,7 @@ pub fn model_card(
     s.push_str("## Data and teachers\n\n");
     s.push_str(&format!(
         "`{}` ({} cases, {} with rendered audio) and `{}` for model selection: the project's corpus (see \
-         `data/README.md`), written by seven independent LLM writers and labelled by two independent LLM teacher passes \
+         `data/README.md`), written by independent LLM writers and labelled by two independent LLM teacher passes \
          with the prompt `prompts/classify.md`; the targets are the vote distributions (`soft_label`, distillation \
          weight {}) and the majority labels (class-weighted cross-entropy). Audio: espeak-ng renders with robot \
          crosstalk and noise; acoustic tokens dropped at random (p = {}) so one model serves text-only and audio \
@@ -770,7 +776,7 @@ pub fn model_card(
     s.push_str(&format!(
         "`bargein train --config training/{}.toml`: AdamW (lr {}, weight decay {}, {:.0}% linear warm-up then linear \
          decay), batch {}, early stopping on dev macro-F1 (mean of text-only and text+audio, patience {}), seed {}. \
-         Best epoch {} of {}; {:.0} s on this machine (2 cores).\n\n",
+         {}Best epoch {} of {}; {:.0} s on this machine (2 cores).\n\n",
         report.name,
         cfg.lr,
         cfg.weight_decay,
@@ -778,6 +784,23 @@ pub fn model_card(
         cfg.batch_size,
         cfg.patience,
         cfg.seed,
+        {
+            let mut aug = String::new();
+            if cfg.lexical.question_mark && cfg.question_dropout > 0.0 {
+                aug.push_str(&format!(
+                    "Examples whose transcript has a `?` are shown without it with probability {} (drawn per example \
+                     and epoch), so its absence is not learned as evidence against a question. ",
+                    cfg.question_dropout
+                ));
+            }
+            if cfg.asr_noise > 0.0 {
+                aug.push_str(&format!(
+                    "Half the examples each epoch are a seeded copy with synthetic ASR noise at {:.0}% WER. ",
+                    cfg.asr_noise * 100.0
+                ));
+            }
+            aug
+        },
         report.best_epoch,
         report.epochs.len(),
         report.seconds
