@@ -60,6 +60,8 @@ fn tiny_config(dir: &Path) -> TrainConfig {
         dropout: 0.1,
         asr_noise: 0.1,
         question_dropout: 0.5,
+        freeze_token_embeddings: false,
+        lexical_head: true,
         inputs: Default::default(),
     }
 }
@@ -74,7 +76,12 @@ fn short_training_learns_and_reloads_identically() {
     let best = report.epochs.iter().map(|e| e.dev_accuracy).fold(0.0, f64::max);
     assert!(best > 0.4, "dev accuracy {best} (chance 0.25)");
     check_plots(&dir.join("model"), &report);
-    // save -> load: the same probabilities as in memory
+    // the lexical head was trained (it starts at zero) and is saved under its checkpoint key
+    let saved = candle_core::safetensors::load(dir.join("model/model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let head = saved["lexical_head.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(head.iter().any(|v| v.abs() > 1e-4), "lexical head never trained");
+    // save -> load: the same probabilities as in memory (the reloaded model decides on the fast
+    // path, training measured with the candle forward, so this also checks the two agree)
     let student = StudentClassifier::load(dir.join("model")).unwrap();
     let dev_cases = read_cases(dir.join("dev.jsonl")).unwrap();
     // no wakewords: every case goes through the classifier

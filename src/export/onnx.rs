@@ -273,7 +273,23 @@ pub fn student_to_onnx(
     let num = b.node("ReduceSum", &[&xm, &axis1], vec![attr_int("keepdims", 0)]); // [B, d]
     let den = b.node("ReduceSum", &[&m, &axis1], vec![attr_int("keepdims", 0)]); // [B, 1]
     let pooled = b.node("Div", &[&num, &den], vec![]);
-    let logits = b.linear(&pooled, "classifier")?;
+    let mut logits = b.linear(&pooled, "classifier")?;
+    if cfg.lexical_head {
+        // bag of lexical tokens: row type * vocab + id of lexical_head.weight, summed over real tokens
+        let (w, dims) = b.weight("lexical_head.weight")?;
+        if dims != [3 * cfg.vocab_size, cfg.labels] {
+            return Err(candle_core::Error::Msg("lexical_head.weight: shape does not match the config".into()));
+        }
+        let head = b.init_f32("lexical_head.weight", &w, &dims);
+        let vocab = b.init_i64("vocab_size", &[cfg.vocab_size as i64]);
+        let off = b.node("Mul", &["type_ids", &vocab], vec![]);
+        let rows = b.node("Add", &[&off, "input_ids"], vec![]);
+        let bag = b.node("Gather", &[&head, &rows], vec![attr_int("axis", 0)]); // [B, L, labels]
+        let lm = b.node("Unsqueeze", &["lex_mask", &axis2], vec![]); // [B, L, 1]
+        let bag = b.node("Mul", &[&bag, &lm], vec![]);
+        let bag = b.node("ReduceSum", &[&bag, &axis1], vec![attr_int("keepdims", 0)]); // [B, labels]
+        logits = b.node("Add", &[&logits, &bag], vec![]);
+    }
     b.node_named("Identity", &[&logits], vec![], "logits");
     let t = b.scalar_f32("temperature", temperature as f32);
     let scaled = b.node("Div", &[&logits, &t], vec![]);

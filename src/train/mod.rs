@@ -100,6 +100,13 @@ pub struct TrainConfig {
     /// recogniser that does not punctuate never gives it). 0 disables.
     #[serde(default)]
     pub question_dropout: f64,
+    /// Keep the token embeddings as initialised (e.g. projected from MiniLM) instead of
+    /// training them: the largest block of parameters, and the one a small corpus overfits.
+    #[serde(default)]
+    pub freeze_token_embeddings: bool,
+    /// Add the linear bag-of-tokens head beside the encoder (`ModelConfig::lexical_head`).
+    #[serde(default)]
+    pub lexical_head: bool,
     /// The parts of the interruption the model sees (`[inputs]`: `user_words`, `unsaid_words`,
     /// `timing`; all on by default), for ablations; written into `config.json`.
     #[serde(default)]
@@ -254,7 +261,9 @@ pub fn init_weights(varmap: &VarMap, seed: u64) -> Result<(), TrainError> {
         let shape = var.shape().clone();
         let n = shape.elem_count();
         let dims = shape.dims().to_vec();
-        let values: Vec<f32> = if name.contains("norm") {
+        let values: Vec<f32> = if name.starts_with("lexical_head") {
+            vec![0.0; n] // starts as the plain encoder
+        } else if name.contains("norm") {
             vec![if name.ends_with("weight") { 1.0 } else { 0.0 }; n]
         } else if name.starts_with("embeddings.") && !name.contains("timing") && !name.contains("acoustic") {
             (0..n)
@@ -492,6 +501,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         timing_dim: crate::features::timing::N_TIMING,
         layer_norm_eps: 1e-5,
         labels: 4,
+        lexical_head: cfg.lexical_head,
     };
     let dev = Device::Cpu;
     let varmap = VarMap::new();
@@ -501,8 +511,17 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         init_from_pretrained(&varmap, path, &kept_ids, cfg.hidden, cfg.seed)?;
     }
     let parameters: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+    let trained: Vec<candle_core::Var> = {
+        let data = varmap.data().lock().expect("varmap lock");
+        let mut named: Vec<(&String, &candle_core::Var)> = data
+            .iter()
+            .filter(|(k, _)| !(cfg.freeze_token_embeddings && k.as_str() == "embeddings.tokens.weight"))
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(b.0));
+        named.into_iter().map(|(_, v)| v.clone()).collect()
+    };
     let mut opt = candle_nn::AdamW::new(
-        varmap.all_vars(),
+        trained,
         candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: cfg.weight_decay, ..Default::default() },
     )?;
     let weights = class_weights(&train_cases, cfg.class_weighting);

@@ -57,6 +57,8 @@ pub struct FastStudent {
     layers: Vec<LayerW>,
     final_norm: Norm,
     classifier: Lin,
+    /// `lexical_head.weight` `[3 * vocab, labels]` when the model has one.
+    lexical_head: Option<Vec<f32>>,
     /// Scratch space, reused between calls (a lock, so that one model can serve several threads).
     scratch: Mutex<Scratch>,
 }
@@ -253,6 +255,7 @@ impl FastStudent {
             layers,
             final_norm: norm(t, "final_norm")?,
             classifier: lin(t, "classifier", d, cfg.labels)?,
+            lexical_head: if cfg.lexical_head { Some(get(t, "lexical_head.weight")?) } else { None },
             cfg: cfg.clone(),
             scratch: Mutex::new(Scratch::default()),
         })
@@ -351,7 +354,18 @@ impl FastStudent {
         }
         pooled.iter_mut().for_each(|v| *v /= s as f32);
         linear(&self.classifier, &pooled, 1, tmp);
-        [tmp[0], tmp[1], tmp[2], tmp[3]]
+        let mut out = [tmp[0], tmp[1], tmp[2], tmp[3]];
+        if let Some(head) = &self.lexical_head {
+            let labels = cfg.labels;
+            for i in 0..l {
+                let id = (input.ids[i] as usize).min(cfg.vocab_size - 1);
+                let row = (input.type_ids[i] as usize).min(2) * cfg.vocab_size + id;
+                for (k, o) in out.iter_mut().enumerate() {
+                    *o += head[row * labels + k];
+                }
+            }
+        }
+        out
     }
 
     /// Calibrated probabilities of one example.

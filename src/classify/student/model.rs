@@ -27,6 +27,12 @@ pub struct ModelConfig {
     pub timing_dim: usize,
     pub layer_norm_eps: f64,
     pub labels: usize,
+    /// A linear head straight on the lexical tokens beside the encoder: each token adds the
+    /// row of `lexical_head.weight` `[3 * vocab_size, labels]` for its (type, id) to the logits
+    /// (a bag of words per segment, the part of the evidence a linear model reads best). Off
+    /// in models from before it existed.
+    #[serde(default)]
+    pub lexical_head: bool,
 }
 
 impl ModelConfig {
@@ -145,6 +151,7 @@ pub struct Student {
     layers: Vec<Layer>,
     final_norm: LayerNorm,
     classifier: Linear,
+    lexical_head: Option<Embedding>,
 }
 
 impl Student {
@@ -179,6 +186,11 @@ impl Student {
             layers,
             final_norm: ln(d, vb.pp("final_norm"))?,
             classifier: linear(d, cfg.labels, vb.pp("classifier"))?,
+            lexical_head: if cfg.lexical_head {
+                Some(embedding(3 * cfg.vocab_size, cfg.labels, vb.pp("lexical_head"))?)
+            } else {
+                None
+            },
             config: cfg.clone(),
         })
     }
@@ -219,7 +231,18 @@ impl Student {
         let x = self.final_norm.forward(&x)?;
         let m = keep.unsqueeze(2)?; // [B, S, 1]
         let pooled = x.broadcast_mul(&m)?.sum(1)?.broadcast_div(&m.sum(1)?)?;
-        self.classifier.forward(&pooled)
+        let logits = self.classifier.forward(&pooled)?;
+        match &self.lexical_head {
+            None => Ok(logits),
+            Some(head) => {
+                // row of each lexical token: type * vocab + id (exact in f32 far beyond any vocabulary)
+                let rows = ((batch.type_ids.to_dtype(DType::F32)? * cfg.vocab_size as f64)?
+                    + batch.ids.to_dtype(DType::F32)?)?
+                .to_dtype(DType::U32)?;
+                let bag = head.forward(&rows)?.broadcast_mul(&batch.lex_mask.unsqueeze(2)?)?.sum(1)?; // [B, labels]
+                logits + bag
+            }
+        }
     }
 
     /// Calibrated probabilities `[B, labels]`.
