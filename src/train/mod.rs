@@ -732,7 +732,7 @@ pub fn model_card(
     s.push_str(&format!(
         "Pre-norm transformer encoder in candle: hidden {}, {} layers, {} heads, FFN {}, {} parameters; vocabulary {} \
          WordPiece tokens ({}); at most {} word tokens (`[CLS] user [SEP] said tail [SEP] unsaid head [SEP]`), one \
-         timing token, four acoustic tokens (masked without audio).{} {} Probabilities are calibrated with \
+         timing token, four acoustic tokens (masked without audio).{}{} {} Probabilities are calibrated with \
          temperature {:.2} fitted on dev.{}\n\n",
         cfg.hidden,
         cfg.layers,
@@ -752,6 +752,13 @@ pub fn model_card(
         if cfg.lexical.question_mark {
             " A `?` in the user's transcript is kept as one token at the end of the user's words (recognisers \
              that punctuate give it from the intonation); everything else is lower-cased and unpunctuated."
+        } else {
+            ""
+        },
+        if cfg.lexical_head {
+            " Beside the encoder, a linear head on the lexical tokens (`lexical_head.weight`, one row of four \
+             logits per token and segment, summed over the real tokens, zero at the start) adds to the logits: \
+             a bag of words the small corpus fits without overfitting the encoder."
         } else {
             ""
         },
