@@ -433,49 +433,37 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
     let enc = LexicalEncoder::new(tokenizer, cfg.lexical.clone()).map_err(|e| TrainError::Other(e.to_string()))?;
     // inputs
     let audio = load_audio(&cfg.audio)?;
-    let mut train_text = Vec::with_capacity(train_cases.len());
-    let mut train_audio: Vec<Option<ModelInput>> = Vec::with_capacity(train_cases.len());
-    for c in &train_cases {
-        train_text.push(case_input_with(&enc, c, None, &cfg.inputs)?);
-        train_audio.push(match audio.get(&c.id) {
-            Some(a) => Some(case_input_with(&enc, c, Some(a), &cfg.inputs)?),
-            None => None,
-        });
-    }
+    let inputs_of = |cases: &[Case]| -> Result<(Vec<ModelInput>, Vec<Option<ModelInput>>), TrainError> {
+        let text = cases.iter().map(|c| case_input_with(&enc, c, None, &cfg.inputs)).collect::<Result<_, _>>()?;
+        let with_audio = cases
+            .iter()
+            .map(|c| audio.get(&c.id).map(|a| case_input_with(&enc, c, Some(a), &cfg.inputs)).transpose())
+            .collect::<Result<_, _>>()?;
+        Ok((text, with_audio))
+    };
+    let (train_text, train_audio) = inputs_of(&train_cases)?;
     // a seeded noisy copy of every training example, used for half of them each epoch
     let (noisy_text, noisy_audio) = if cfg.asr_noise > 0.0 {
         let mut noisy_cases = train_cases.clone();
         crate::eval::add_asr_noise(&mut noisy_cases, cfg.asr_noise, cfg.seed);
-        let text: Vec<ModelInput> =
-            noisy_cases.iter().map(|c| case_input_with(&enc, c, None, &cfg.inputs)).collect::<Result<_, _>>()?;
-        let audio: Vec<Option<ModelInput>> = noisy_cases
-            .iter()
-            .map(|c| audio.get(&c.id).map(|a| case_input_with(&enc, c, Some(a), &cfg.inputs)).transpose())
-            .collect::<Result<_, _>>()?;
+        let (text, audio) = inputs_of(&noisy_cases)?;
         (Some(text), Some(audio))
     } else {
         (None, None)
     };
-    // the same examples without the question mark, for question_dropout
-    let unmarked: Vec<Option<(ModelInput, Option<ModelInput>)>> =
-        if cfg.question_dropout > 0.0 && cfg.lexical.question_mark {
-            train_cases
-                .iter()
-                .map(|c| {
-                    if !c.user_text.contains('?') {
-                        return Ok(None);
-                    }
-                    let mut plain = c.clone();
-                    plain.user_text = plain.user_text.replace('?', " ");
-                    let text = case_input_with(&enc, &plain, None, &cfg.inputs)?;
-                    let with_audio =
-                        audio.get(&c.id).map(|a| case_input_with(&enc, &plain, Some(a), &cfg.inputs)).transpose()?;
-                    Ok(Some((text, with_audio)))
-                })
-                .collect::<Result<_, TrainError>>()?
-        } else {
-            Vec::new()
-        };
+    // for question_dropout: which examples have a question mark, and their inputs without it
+    let marked: Vec<bool> = if cfg.question_dropout > 0.0 && cfg.lexical.question_mark {
+        train_cases.iter().map(|c| c.user_text.contains('?')).collect()
+    } else {
+        Vec::new()
+    };
+    let (unmarked_text, unmarked_audio) = if marked.contains(&true) {
+        let mut plain = train_cases.clone();
+        plain.iter_mut().for_each(|c| c.user_text = c.user_text.replace('?', " "));
+        inputs_of(&plain)?
+    } else {
+        (Vec::new(), Vec::new())
+    };
     let dev_text: Vec<ModelInput> =
         dev_cases.iter().map(|c| case_input_with(&enc, c, None, &cfg.inputs)).collect::<Result<_, _>>()?;
     let dev_audio: Vec<ModelInput> = dev_cases
@@ -556,10 +544,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
                     let noisy = noisy_text.is_some() && rng.random_bool(0.5);
                     let (text, with_audio) = match (noisy, &noisy_text, &noisy_audio) {
                         (true, Some(t), Some(a)) => (&t[i], &a[i]),
-                        _ => match unmarked.get(i) {
-                            Some(Some((t, a))) if rng.random_bool(cfg.question_dropout.min(1.0)) => (t, a),
-                            _ => (&train_text[i], &train_audio[i]),
-                        },
+                        _ if marked.get(i) == Some(&true) && rng.random_bool(cfg.question_dropout.min(1.0)) => {
+                            (&unmarked_text[i], &unmarked_audio[i])
+                        }
+                        _ => (&train_text[i], &train_audio[i]),
                     };
                     match with_audio {
                         Some(a) if rng.random::<f64>() >= cfg.audio_dropout => a,
