@@ -4,9 +4,9 @@
 //! yet to say [SEP]`, every piece normalised the same way in training and at run time (ASR
 //! style: lower case, punctuation dropped, fillers kept as words; see
 //! [`crate::features::text::normalize`]; with [`LexicalConfig::question_mark`] a `?` in the
-//! user's transcript is kept as one token ending the user's words). The user's words come first and are kept whole up to
-//! `max_user` tokens; the rest of the budget goes to the robot's said tail and unsaid head in the
-//! ratio `said_share`. Type ids mark the three parts (0 user, 1 said, 2 unsaid).
+//! user's transcript is kept as one token ending the user's words). The user's words come first
+//! and are kept whole up to `max_user` tokens; the rest of the budget goes to the robot's said
+//! tail and unsaid head in the ratio `said_share`. Type ids mark the three parts (0 user, 1 said, 2 unsaid).
 
 use super::text::normalize;
 use hf_hub::{Repo, RepoType};
