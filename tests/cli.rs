@@ -229,6 +229,40 @@ fn eval_json_on_fixture() {
     assert_eq!(v["per_setting"]["cooking-coach"]["n"], 9);
 }
 
+#[test]
+fn eval_writes_one_prediction_per_case() {
+    let out = temp_file("predictions.jsonl", b"stale");
+    let path = out.to_str().unwrap();
+    let args = ["eval", "--data", "tests/fixtures/cases.jsonl", "--classifier", "rules", "--json", "--predictions", path];
+    let v = stdout_json(&run(&args));
+    assert!(v.get("predictions").is_none(), "the rows are not in the report");
+    let rows: Vec<Value> =
+        std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(rows.len(), 16);
+    let cases: Vec<Value> = std::fs::read_to_string(root().join("tests/fixtures/cases.jsonl"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let mut right = 0;
+    for (row, case) in rows.iter().zip(&cases) {
+        assert_eq!(row["id"], case["id"]);
+        assert_eq!(row["label"], case["label"]);
+        let probs: Vec<f64> = row["probs"].as_array().unwrap().iter().map(|p| p.as_f64().unwrap()).collect();
+        assert_eq!(probs.len(), 4);
+        assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-5, "{row}");
+        right += (row["label"] == row["predicted"]) as usize;
+    }
+    // the same 15 of 16 as the report's accuracy
+    assert_eq!(right, 15);
+    // an unwritable path is bad input naming the flag
+    assert_bad_input(
+        &run(&["eval", "--data", "tests/fixtures/cases.jsonl", "--classifier", "rules", "--predictions", "no/such/dir/p.jsonl"]),
+        "--predictions",
+    );
+}
+
 /// Actions of a replayed script, one word each ("resume_from:12", "speak:wrap-up"), with the
 /// strategies decided ("|continue").
 fn action_sequence(script: &str) -> Vec<String> {

@@ -62,7 +62,7 @@ fn tiny_config(dir: &Path) -> TrainConfig {
         question_dropout: 0.5,
         freeze_token_embeddings: false,
         lexical_head: true,
-        inputs: Default::default(),
+        inputs: bargein::classify::student::InputConfig { overlap: true, ..Default::default() },
     }
 }
 
@@ -127,6 +127,12 @@ fn short_training_learns_and_reloads_identically() {
     std::fs::write(broken.join("config.json"), cfg.replace("\"format_version\": 1", "\"format_version\": 99")).unwrap();
     let e = err(&broken);
     assert!(e.contains("config.json") && e.contains("99"), "{e}");
+    reset();
+    // the overlap features switched off: one timing value per feature no longer fits the weights
+    assert!(cfg.contains("\"overlap\": true"), "the tiny model has the overlap features");
+    std::fs::write(broken.join("config.json"), cfg.replace("\"overlap\": true", "\"overlap\": false")).unwrap();
+    let e = err(&broken);
+    assert!(e.contains("config.json") && e.contains("timing_dim"), "{e}");
     reset();
     std::fs::write(broken.join("config.json"), "{\"format_version\": 1}").unwrap();
     assert!(err(&broken).contains("config.json"));

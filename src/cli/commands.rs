@@ -82,7 +82,7 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Eval { data, noise, noise_seed, audio, classifier, model, rules, llm, json } => {
+        Command::Eval { data, noise, noise_seed, audio, classifier, model, rules, llm, json, predictions } => {
             let (decider, cascade) = decider(classifier, &model, &rules, &llm)?;
             let mut cases = read_cases(&data).map_err(bad)?;
             if !(0.0..=1.0).contains(&noise) {
@@ -98,6 +98,15 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
                 if audio.is_empty() { None } else { Some(bargein::train::load_audio(&audio).map_err(bad)?) };
             let report = bargein::eval::evaluate_with_audio(&decider, &cases, summaries.as_ref())
                 .map_err(|e| bad(anyhow!("{}: {e}", data.display())))?;
+            if let Some(path) = &predictions {
+                let mut out = String::new();
+                for p in &report.predictions {
+                    out.push_str(&serde_json::to_string(p).map_err(super::internal)?);
+                    out.push('\n');
+                }
+                bargein::data::atomic_write(path, out.as_bytes())
+                    .map_err(|e| bad(anyhow!("--predictions {}: {e}", path.display())))?;
+            }
             let cascade = cascade.map(|c| {
                 let (decisions, asked) = c.stats.get();
                 let answered = report.classified_by.get("llm").copied().unwrap_or(0);

@@ -134,6 +134,10 @@ pub enum Command {
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
+        /// Also write one JSON line per case (id, label, predicted, probs, strategy,
+        /// classified_by) to this file, for error analysis.
+        #[arg(long)]
+        predictions: Option<PathBuf>,
     },
     /// Train the student model (config in training/NAME.toml).
     Train {

@@ -77,6 +77,23 @@ pub struct Report {
     /// Who gave the intent of each case (`rule`, `student`, `llm`, ...) -> number of cases; for
     /// a cascade, `llm` / `n` is the fallback rate.
     pub classified_by: BTreeMap<String, usize>,
+    /// One row per case, in input order (not in the JSON report; `eval --predictions` writes
+    /// them as JSON Lines).
+    #[serde(skip)]
+    pub predictions: Vec<CasePrediction>,
+}
+
+/// What the classifier made of one case: for error analysis.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct CasePrediction {
+    pub id: String,
+    pub label: &'static str,
+    pub predicted: &'static str,
+    /// The classifier's probabilities in `Intent::ALL` order.
+    pub probs: [f32; 4],
+    pub strategy: &'static str,
+    /// Who gave the intent (`rule`, `student`, `llm`, ...).
+    pub classified_by: String,
 }
 
 /// Scores of predicted against true intents.
@@ -208,6 +225,7 @@ pub fn evaluate_with_audio(
     let mut settings: BTreeMap<String, Tally> = BTreeMap::new();
     let finish_up_s = decider.detector.config().finish_up_s;
     let mut classified_by: BTreeMap<String, usize> = BTreeMap::new();
+    let mut predictions = Vec::with_capacity(cases.len());
     for case in cases {
         let truth = case.label.ok_or_else(|| EvalError::Unlabelled { id: case.id.clone() })?;
         let mut q = Query::from_case(case);
@@ -217,7 +235,16 @@ pub fn evaluate_with_audio(
             decider.decide_with_intent(&q).map_err(|source| EvalError::Classify { id: case.id.clone(), source })?;
         latencies.push(started.elapsed().as_secs_f64() * 1e3);
         let predicted = decision.intent().expect("decide_with_intent always gives an intent");
-        *classified_by.entry(decision.classified_by.clone().unwrap_or_else(|| "rule".into())).or_default() += 1;
+        let by = decision.classified_by.clone().unwrap_or_else(|| "rule".into());
+        predictions.push(CasePrediction {
+            id: case.id.clone(),
+            label: truth.as_str(),
+            predicted: predicted.as_str(),
+            probs: decision.probs.map(|p| p.0).unwrap_or_default(),
+            strategy: decision.strategy.as_str(),
+            classified_by: by.clone(),
+        });
+        *classified_by.entry(by).or_default() += 1;
         tally.add(truth, predicted);
         handling.add(truth, &decision, finish_up_s);
         if let Some(setting) = case.extra.get("setting").and_then(|v| v.as_str()) {
@@ -242,6 +269,7 @@ pub fn evaluate_with_audio(
             .map(|(k, t)| (k, SettingScores { n: t.n(), accuracy: t.accuracy(), macro_f1: t.macro_f1() }))
             .collect(),
         classified_by,
+        predictions,
     })
 }
 

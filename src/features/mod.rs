@@ -4,6 +4,7 @@
 pub mod acoustic;
 pub mod audio;
 pub mod lexical;
+pub mod overlap;
 pub mod summary;
 pub mod text;
 pub mod timing;

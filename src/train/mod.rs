@@ -486,7 +486,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         max_tokens: cfg.lexical.max_len,
         acoustic_tokens: crate::features::summary::N_TOKENS,
         acoustic_dim: crate::features::summary::TOKEN_DIM,
-        timing_dim: crate::features::timing::N_TIMING,
+        timing_dim: cfg.inputs.timing_dim(),
         layer_norm_eps: 1e-5,
         labels: 4,
         lexical_head: cfg.lexical_head,
@@ -672,7 +672,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         temperature: report.temperature,
         fallback_below: cfg.fallback_below,
         labels: Intent::ALL.iter().map(|i| i.as_str().to_string()).collect(),
-        features: crate::classify::student::FeatureRecipe::for_lexical(&cfg.lexical),
+        features: crate::classify::student::FeatureRecipe::for_model(&cfg.lexical, &cfg.inputs),
         inputs: cfg.inputs,
     };
     let tmp = out.join(".model.safetensors.tmp");
@@ -764,10 +764,17 @@ pub fn model_card(
             String::new()
         } else {
             format!(
-                " Ablation inputs: user words {}, unsaid words {}, robot timing {}.",
+                " Inputs: user words {}, unsaid words {}, robot timing {}, overlap features {}.{}",
                 if cfg.inputs.user_words { "on" } else { "off" },
                 if cfg.inputs.unsaid_words { "on" } else { "off" },
-                if cfg.inputs.timing { "on" } else { "off" }
+                if cfg.inputs.timing { "on" } else { "off" },
+                if cfg.inputs.overlap { "on" } else { "off" },
+                if cfg.inputs.overlap {
+                    " The overlap features (how many of the user's words are in the robot's said tail and unsaid \
+                     head, and the longest shared runs; `src/features/overlap.rs`) join the timing token."
+                } else {
+                    ""
+                }
             )
         }
     ));

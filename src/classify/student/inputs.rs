@@ -4,6 +4,7 @@ use crate::classify::Input;
 use crate::features::lexical::{LexicalEncoder, LexicalError};
 use crate::features::summary::{AcousticSummary, N_TOKENS, TOKEN_DIM};
 use crate::features::text::counted_words;
+use crate::features::overlap::{overlap_features, N_OVERLAP};
 use crate::features::timing::{timing_features, N_TIMING};
 
 /// The model's inputs for one example.
@@ -11,7 +12,9 @@ use crate::features::timing::{timing_features, N_TIMING};
 pub struct ModelInput {
     pub ids: Vec<u32>,
     pub type_ids: Vec<u32>,
-    pub timing: [f32; N_TIMING],
+    /// The timing token's values: the [`N_TIMING`] timing features, then with
+    /// [`InputConfig::overlap`] the [`N_OVERLAP`] overlap features.
+    pub timing: Vec<f32>,
     pub acoustic: Option<[[f32; TOKEN_DIM]; N_TOKENS]>,
 }
 
@@ -27,18 +30,28 @@ pub struct InputConfig {
     /// The robot-side timing features: elapsed, remaining, speaking rate, said fraction (the
     /// overlap duration and the user's word count stay).
     pub timing: bool,
+    /// How the user's words overlap the robot's said tail and unsaid head
+    /// ([`crate::features::overlap`]), appended to the timing token. Computed from the robot's
+    /// words whether or not the unsaid words are a token segment. Off in models from before it
+    /// existed.
+    pub overlap: bool,
 }
 
 impl Default for InputConfig {
     fn default() -> Self {
-        InputConfig { user_words: true, unsaid_words: true, timing: true }
+        InputConfig { user_words: true, unsaid_words: true, timing: true, overlap: false }
     }
 }
 
 impl InputConfig {
-    /// Everything on: the default model's inputs.
+    /// The inputs of the first models: words, unsaid words and timing on, no overlap features.
     pub fn is_full(&self) -> bool {
         *self == InputConfig::default()
+    }
+
+    /// Values of the timing token.
+    pub fn timing_dim(&self) -> usize {
+        N_TIMING + if self.overlap { N_OVERLAP } else { 0 }
     }
 }
 
@@ -74,6 +87,10 @@ pub fn model_input_with(
         for k in [0, 1, 4, 5] {
             timing[k] = 0.0;
         }
+    }
+    let mut timing = timing.to_vec();
+    if parts.overlap {
+        timing.extend(overlap_features(user, input.said, input.unsaid));
     }
     Ok(ModelInput {
         ids: e.ids,

@@ -68,10 +68,14 @@ impl Default for FeatureRecipe {
 }
 
 impl FeatureRecipe {
-    /// The recipe of a model with this lexical configuration (the text normalisation says
-    /// whether a question mark is kept).
-    pub fn for_lexical(lexical: &LexicalConfig) -> FeatureRecipe {
+    /// The recipe of a model with this lexical configuration and these inputs (the text
+    /// normalisation says whether a question mark is kept; the timing list has the overlap
+    /// features when they are on).
+    pub fn for_model(lexical: &LexicalConfig, inputs: &InputConfig) -> FeatureRecipe {
         let mut r = FeatureRecipe::default();
+        if inputs.overlap {
+            r.timing.extend(crate::features::overlap::NAMES.iter().map(|n| format!("{n} (src/features/overlap.rs)")));
+        }
         if lexical.question_mark {
             r.text_normalisation = "lower case, punctuation dropped, fillers kept (src/features/text.rs); when the \
                                     user's transcript has a '?', one '?' token ends the user's words"
@@ -151,6 +155,17 @@ impl StudentClassifier {
             return Err(ModelError::Invalid {
                 path: cfg_path,
                 reason: "labels must be the four intents in order".into(),
+            });
+        }
+        if config.model.timing_dim != config.inputs.timing_dim() {
+            return Err(ModelError::Invalid {
+                path: cfg_path,
+                reason: format!(
+                    "model.timing_dim is {} but the inputs give {} timing values (overlap {})",
+                    config.model.timing_dim,
+                    config.inputs.timing_dim(),
+                    if config.inputs.overlap { "on" } else { "off" }
+                ),
             });
         }
         let tok_path = need(dir.join("tokenizer.json"))?;
