@@ -233,7 +233,8 @@ fn eval_json_on_fixture() {
 fn eval_writes_one_prediction_per_case() {
     let out = temp_file("predictions.jsonl", b"stale");
     let path = out.to_str().unwrap();
-    let args = ["eval", "--data", "tests/fixtures/cases.jsonl", "--classifier", "rules", "--json", "--predictions", path];
+    let args =
+        ["eval", "--data", "tests/fixtures/cases.jsonl", "--classifier", "rules", "--json", "--predictions", path];
     let v = stdout_json(&run(&args));
     assert!(v.get("predictions").is_none(), "the rows are not in the report");
     let rows: Vec<Value> =
@@ -258,7 +259,15 @@ fn eval_writes_one_prediction_per_case() {
     assert_eq!(right, 15);
     // an unwritable path is bad input naming the flag
     assert_bad_input(
-        &run(&["eval", "--data", "tests/fixtures/cases.jsonl", "--classifier", "rules", "--predictions", "no/such/dir/p.jsonl"]),
+        &run(&[
+            "eval",
+            "--data",
+            "tests/fixtures/cases.jsonl",
+            "--classifier",
+            "rules",
+            "--predictions",
+            "no/such/dir/p.jsonl",
+        ]),
         "--predictions",
     );
 }

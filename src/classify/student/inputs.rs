@@ -2,9 +2,9 @@
 
 use crate::classify::Input;
 use crate::features::lexical::{LexicalEncoder, LexicalError};
+use crate::features::overlap::{overlap_features, N_OVERLAP};
 use crate::features::summary::{AcousticSummary, N_TOKENS, TOKEN_DIM};
 use crate::features::text::counted_words;
-use crate::features::overlap::{overlap_features, N_OVERLAP};
 use crate::features::timing::{timing_features, N_TIMING};
 
 /// The model's inputs for one example.
