@@ -59,6 +59,8 @@ fn tiny_config(dir: &Path) -> TrainConfig {
         init_embeddings: None,
         dropout: 0.1,
         asr_noise: 0.1,
+        asr_noise_copies: 2,
+        ema: 0.99,
         question_dropout: 0.5,
         freeze_token_embeddings: false,
         lexical_head: true,

@@ -94,6 +94,15 @@ pub struct TrainConfig {
     /// examples (a seeded noisy copy of each; 0 disables).
     #[serde(default)]
     pub asr_noise: f64,
+    /// With `asr_noise`: how many differently seeded noisy copies to make; epoch `e` uses copy
+    /// `e % copies`, so the model meets new recognition errors on the same cases (1 = one fixed
+    /// copy, as before this switch existed).
+    #[serde(default = "one")]
+    pub asr_noise_copies: usize,
+    /// Decay of an exponential moving average of the trained weights, updated after every step
+    /// (0 disables). With it, dev is scored, and the best epoch kept, on the averaged weights.
+    #[serde(default)]
+    pub ema: f64,
     /// With `lexical.question_mark`: probability that a training example whose transcript has a
     /// `?` is shown without it (drawn per example and epoch), so that the model learns the mark
     /// as evidence for a question without learning its absence as evidence against one (a
@@ -111,6 +120,10 @@ pub struct TrainConfig {
     /// `timing`; all on by default), for ablations; written into `config.json`.
     #[serde(default)]
     pub inputs: InputConfig,
+}
+
+fn one() -> usize {
+    1
 }
 
 fn yes() -> bool {
@@ -442,15 +455,16 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         Ok((text, with_audio))
     };
     let (train_text, train_audio) = inputs_of(&train_cases)?;
-    // a seeded noisy copy of every training example, used for half of them each epoch
-    let (noisy_text, noisy_audio) = if cfg.asr_noise > 0.0 {
-        let mut noisy_cases = train_cases.clone();
-        crate::eval::add_asr_noise(&mut noisy_cases, cfg.asr_noise, cfg.seed);
-        let (text, audio) = inputs_of(&noisy_cases)?;
-        (Some(text), Some(audio))
-    } else {
-        (None, None)
-    };
+    // seeded noisy copies of every training example, one of them used for half of the examples
+    // each epoch (copy 0 has the run's seed, so one copy is what the switch always gave)
+    let mut noisy_copies: Vec<(Vec<ModelInput>, Vec<Option<ModelInput>>)> = Vec::new();
+    if cfg.asr_noise > 0.0 {
+        for k in 0..cfg.asr_noise_copies.max(1) as u64 {
+            let mut noisy_cases = train_cases.clone();
+            crate::eval::add_asr_noise(&mut noisy_cases, cfg.asr_noise, cfg.seed.wrapping_add(k * 0x9e37_79b9));
+            noisy_copies.push(inputs_of(&noisy_cases)?);
+        }
+    }
     // for question_dropout: which examples have a question mark, and their inputs without it
     let marked: Vec<bool> = if cfg.question_dropout > 0.0 && cfg.lexical.question_mark {
         train_cases.iter().map(|c| c.user_text.contains('?')).collect()
@@ -508,6 +522,9 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         named.sort_by(|a, b| a.0.cmp(b.0));
         named.into_iter().map(|(_, v)| v.clone()).collect()
     };
+    let ema_on = cfg.ema > 0.0 && cfg.ema < 1.0;
+    let ema_vars: Vec<candle_core::Var> = if ema_on { trained.clone() } else { Vec::new() };
+    let mut ema: Vec<Tensor> = ema_vars.iter().map(|v| v.as_tensor().detach().copy()).collect::<Result<_, _>>()?;
     let mut opt = candle_nn::AdamW::new(
         trained,
         candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: cfg.weight_decay, ..Default::default() },
@@ -531,6 +548,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
             order.swap(i, rng.random_range(0..=i));
         }
         let mut loss_sum = 0.0;
+        let noisy = noisy_copies.get(epoch % noisy_copies.len().max(1));
+        let (noisy_text, noisy_audio) = (noisy.map(|n| &n.0), noisy.map(|n| &n.1));
         for chunk in order.chunks(cfg.batch_size.max(1)) {
             let lr = if step < warmup {
                 cfg.lr * (step + 1) as f64 / warmup as f64
@@ -542,7 +561,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
                 .iter()
                 .map(|&i| {
                     let noisy = noisy_text.is_some() && rng.random_bool(0.5);
-                    let (text, with_audio) = match (noisy, &noisy_text, &noisy_audio) {
+                    let (text, with_audio) = match (noisy, noisy_text, noisy_audio) {
                         (true, Some(t), Some(a)) => (&t[i], &a[i]),
                         _ if marked.get(i) == Some(&true) && rng.random_bool(cfg.question_dropout.min(1.0)) => {
                             (&unmarked_text[i], &unmarked_audio[i])
@@ -576,10 +595,22 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
             let ce = ((hard.clone() * &logp)?.sum_all()? / hard.sum_all()?)?.neg()?;
             let loss = ((distill * cfg.distill_weight)? + (ce * (1.0 - cfg.distill_weight))?)?;
             opt.backward_step(&loss)?;
+            if ema_on {
+                // warm-up of the average: early steps weigh the young weights less
+                let d = cfg.ema.min((1 + step) as f64 / (10 + step) as f64);
+                for (e, v) in ema.iter_mut().zip(&ema_vars) {
+                    *e = (e.affine(d, 0.0)? + v.as_tensor().detach().affine(1.0 - d, 0.0)?)?;
+                }
+            }
             let l = loss.to_scalar::<f32>()? as f64;
             loss_sum += l;
             step += 1;
             progress(Progress::Step { step, total, loss: l });
+        }
+        // with the average on, dev sees (and a snapshot keeps) the averaged weights
+        let raw: Vec<Tensor> = ema_vars.iter().map(|v| v.as_tensor().copy()).collect::<Result<_, _>>()?;
+        for (v, e) in ema_vars.iter().zip(&ema) {
+            v.set(e)?;
         }
         let dev_refs: Vec<&ModelInput> = dev_text.iter().collect();
         let dev_audio_refs: Vec<&ModelInput> = dev_audio.iter().collect();
@@ -611,6 +642,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
             if since_best >= cfg.patience {
                 break;
             }
+        }
+        // training goes on from the raw weights
+        for (v, r) in ema_vars.iter().zip(&raw) {
+            v.set(r)?;
         }
     }
     let (_, best_epoch, snapshot) = best.ok_or_else(|| TrainError::Other("no epoch ran".into()))?;
@@ -816,8 +851,20 @@ pub fn model_card(
             }
             if cfg.asr_noise > 0.0 {
                 aug.push_str(&format!(
-                    "Half the examples each epoch are a seeded copy with synthetic ASR noise at {:.0}% WER. ",
-                    cfg.asr_noise * 100.0
+                    "Half the examples each epoch are a seeded copy with synthetic ASR noise at {:.0}% WER{}. ",
+                    cfg.asr_noise * 100.0,
+                    if cfg.asr_noise_copies > 1 {
+                        format!(" ({} differently seeded copies, one per epoch in turn)", cfg.asr_noise_copies)
+                    } else {
+                        String::new()
+                    }
+                ));
+            }
+            if cfg.ema > 0.0 && cfg.ema < 1.0 {
+                aug.push_str(&format!(
+                    "Dev scoring, epoch selection and the saved weights use an exponential moving average of \
+                     the weights (decay {}, updated every step). ",
+                    cfg.ema
                 ));
             }
             aug
