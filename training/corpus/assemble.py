@@ -150,7 +150,7 @@ def build():
             soft[label] = round(soft[label] + 1 - s, 4)
         split = st[c["setting"]]["split"]
         if split == "train-only":
-            # settings added after the splits were drawn (writers 8-15): all to train, so that
+            # settings added after the splits were drawn (writers 8-31): all to train, so that
             # dev and test stay exactly the cases every earlier figure was measured on
             split = "train"
         elif split != "test":
