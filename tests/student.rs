@@ -292,3 +292,25 @@ fn bench_times_the_reference_in_the_same_run_or_says_it_is_absent() {
     assert!(v["text_decision_ms"]["p50"].as_f64().unwrap() > 0.0);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn train_config_ranges_are_checked_and_the_error_names_the_file() {
+    let shipped = TrainConfig::load(Path::new("training/default.toml")).unwrap();
+    assert!(shipped.ema_on() && (shipped.ema - 0.998).abs() < 1e-12, "ema {}", shipped.ema);
+    assert_eq!(shipped.asr_noise_copies, 1);
+    let text = std::fs::read_to_string("training/default.toml").unwrap();
+    let dir = std::env::temp_dir().join(format!("bargein-trainconfig-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for (from, to, field) in [
+        ("ema = 0.998", "ema = 1.5", "ema"),
+        ("ema = 0.998", "ema = -0.1", "ema"),
+        ("asr_noise = 0.15", "asr_noise = 0.15\nasr_noise_copies = 0", "asr_noise_copies"),
+    ] {
+        assert_eq!(text.matches(from).count(), 1, "{from}");
+        let path = dir.join("bad.toml");
+        std::fs::write(&path, text.replace(from, to)).unwrap();
+        let err = TrainConfig::load(&path).unwrap_err().to_string();
+        assert!(err.contains("bad.toml") && err.contains(field), "{err}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

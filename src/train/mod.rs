@@ -137,7 +137,26 @@ impl TrainConfig {
     pub fn load(path: &Path) -> Result<TrainConfig, TrainError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| TrainError::Config { path: path.into(), reason: e.to_string() })?;
-        toml::from_str(&text).map_err(|e| TrainError::Config { path: path.into(), reason: e.to_string() })
+        let cfg: TrainConfig =
+            toml::from_str(&text).map_err(|e| TrainError::Config { path: path.into(), reason: e.to_string() })?;
+        cfg.check().map_err(|reason| TrainError::Config { path: path.into(), reason })?;
+        Ok(cfg)
+    }
+
+    /// Ranges `serde` cannot express.
+    fn check(&self) -> Result<(), String> {
+        if !(0.0..1.0).contains(&self.ema) {
+            return Err(format!("ema = {}: the decay must be in [0, 1) (0 = off)", self.ema));
+        }
+        if self.asr_noise_copies == 0 {
+            return Err("asr_noise_copies = 0: at least one noisy copy".into());
+        }
+        Ok(())
+    }
+
+    /// Whether the moving average of the weights is on.
+    pub fn ema_on(&self) -> bool {
+        self.ema > 0.0 && self.ema < 1.0
     }
 }
 
@@ -522,8 +541,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         named.sort_by(|a, b| a.0.cmp(b.0));
         named.into_iter().map(|(_, v)| v.clone()).collect()
     };
-    let ema_on = cfg.ema > 0.0 && cfg.ema < 1.0;
-    let ema_vars: Vec<candle_core::Var> = if ema_on { trained.clone() } else { Vec::new() };
+    let ema_vars: Vec<candle_core::Var> = if cfg.ema_on() { trained.clone() } else { Vec::new() };
     let mut ema: Vec<Tensor> = ema_vars.iter().map(|v| v.as_tensor().detach().copy()).collect::<Result<_, _>>()?;
     let mut opt = candle_nn::AdamW::new(
         trained,
@@ -595,7 +613,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
             let ce = ((hard.clone() * &logp)?.sum_all()? / hard.sum_all()?)?.neg()?;
             let loss = ((distill * cfg.distill_weight)? + (ce * (1.0 - cfg.distill_weight))?)?;
             opt.backward_step(&loss)?;
-            if ema_on {
+            if cfg.ema_on() {
                 // warm-up of the average: early steps weigh the young weights less
                 let d = cfg.ema.min((1 + step) as f64 / (10 + step) as f64);
                 for (e, v) in ema.iter_mut().zip(&ema_vars) {
@@ -860,7 +878,7 @@ pub fn model_card(
                     }
                 ));
             }
-            if cfg.ema > 0.0 && cfg.ema < 1.0 {
+            if cfg.ema_on() {
                 aug.push_str(&format!(
                     "Dev scoring, epoch selection and the saved weights use an exponential moving average of \
                      the weights (decay {}, updated every step). ",
