@@ -566,8 +566,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
             order.swap(i, rng.random_range(0..=i));
         }
         let mut loss_sum = 0.0;
-        let noisy = noisy_copies.get(epoch % noisy_copies.len().max(1));
-        let (noisy_text, noisy_audio) = (noisy.map(|n| &n.0), noisy.map(|n| &n.1));
+        let copy = noisy_copies.get(epoch % noisy_copies.len().max(1));
+        let (noisy_text, noisy_audio) = (copy.map(|n| &n.0), copy.map(|n| &n.1));
         for chunk in order.chunks(cfg.batch_size.max(1)) {
             let lr = if step < warmup {
                 cfg.lr * (step + 1) as f64 / warmup as f64
