@@ -14,6 +14,12 @@ fn root() -> PathBuf {
 }
 
 fn tiny_model(dir: &Path) -> bargein::train::TrainReport {
+    tiny_data(dir);
+    train(&tiny_config(dir), &dir.join("model"), |_| {}).unwrap()
+}
+
+/// `train.jsonl` and `dev.jsonl` of the tiny runs in `dir`.
+fn tiny_data(dir: &Path) {
     let train_cases = read_cases(root().join("data/train.jsonl")).unwrap();
     let dev_cases = read_cases(root().join("data/dev.jsonl")).unwrap();
     // a spread of settings: every 10th case
@@ -22,7 +28,6 @@ fn tiny_model(dir: &Path) -> bargein::train::TrainReport {
     std::fs::create_dir_all(dir).unwrap();
     write_cases(dir.join("train.jsonl"), &tr).unwrap();
     write_cases(dir.join("dev.jsonl"), &dv).unwrap();
-    train(&tiny_config(dir), &dir.join("model"), |_| {}).unwrap()
 }
 
 fn tiny_config(dir: &Path) -> TrainConfig {
@@ -64,6 +69,8 @@ fn tiny_config(dir: &Path) -> TrainConfig {
         question_dropout: 0.5,
         freeze_token_embeddings: false,
         lexical_head: true,
+        sentence_teacher: None,
+        sentence_distill: 0.0,
         inputs: bargein::classify::student::InputConfig { overlap: true, ..Default::default() },
     }
 }
@@ -298,6 +305,7 @@ fn train_config_ranges_are_checked_and_the_error_names_the_file() {
     let shipped = TrainConfig::load(Path::new("training/default.toml")).unwrap();
     assert!(shipped.ema_on() && (shipped.ema - 0.998).abs() < 1e-12, "ema {}", shipped.ema);
     assert_eq!(shipped.asr_noise_copies, 1);
+    assert_eq!(shipped.sentence_distill, 0.5);
     let text = std::fs::read_to_string("training/default.toml").unwrap();
     let dir = std::env::temp_dir().join(format!("bargein-trainconfig-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -305,6 +313,8 @@ fn train_config_ranges_are_checked_and_the_error_names_the_file() {
         ("ema = 0.998", "ema = 1.5", "ema"),
         ("ema = 0.998", "ema = -0.1", "ema"),
         ("asr_noise = 0.15", "asr_noise = 0.15\nasr_noise_copies = 0", "asr_noise_copies"),
+        ("sentence_teacher = \"data/cache/all-minilm-l6-v2\"\n", "", "sentence_teacher"),
+        ("sentence_distill = 0.5", "sentence_distill = -1.0", "sentence_distill"),
     ] {
         assert_eq!(text.matches(from).count(), 1, "{from}");
         let path = dir.join("bad.toml");
@@ -313,4 +323,47 @@ fn train_config_ranges_are_checked_and_the_error_names_the_file() {
         assert!(err.contains("bad.toml") && err.contains(field), "{err}");
     }
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn sentence_distill_trains_the_user_states_and_saves_no_projection() {
+    let dir = std::env::temp_dir().join(format!("bargein-sentence-{}", std::process::id()));
+    let bert = dir.join("bert");
+    tiny_bert(&bert);
+    // the targets: one row per case, duplicates alike, each dimension standardised
+    let t =
+        bargein::train::sentence::sentence_targets(&bert, &["yes", "no wait, the other one?", "yes", "stop"]).unwrap();
+    assert_eq!((t.dim, t.rows.len()), (32, 4));
+    assert_eq!(t.rows[0], t.rows[2]);
+    assert!(t.rows[0] != t.rows[1] && t.rows[1] != t.rows[3]);
+    for j in 0..t.dim {
+        let mean: f32 = t.rows.iter().map(|r| r[j]).sum::<f32>() / 4.0;
+        let var: f32 = t.rows.iter().map(|r| (r[j] - mean).powi(2)).sum::<f32>() / 4.0;
+        assert!(mean.abs() < 1e-4 && (var - 1.0).abs() < 1e-3, "dimension {j}: mean {mean}, variance {var}");
+    }
+    // a short run with and without the auxiliary loss, the same seed
+    tiny_data(&dir);
+    let plain = bargein::train::TrainConfig { epochs: 3, ..tiny_config(&dir) };
+    let with =
+        bargein::train::TrainConfig { sentence_teacher: Some(bert.clone()), sentence_distill: 1.0, ..plain.clone() };
+    train(&plain, &dir.join("plain"), |_| {}).unwrap();
+    let report = train(&with, &dir.join("sd"), |_| {}).unwrap();
+    let best = report.epochs.iter().map(|e| e.dev_accuracy).fold(0.0, f64::max);
+    assert!(best > 0.3, "dev accuracy {best} (chance 0.25)");
+    let load = |d: &str| {
+        candle_core::safetensors::load(dir.join(d).join("model.safetensors"), &candle_core::Device::Cpu).unwrap()
+    };
+    let (a, b) = (load("plain"), load("sd"));
+    let mut keys: Vec<&String> = b.keys().collect();
+    keys.sort();
+    let mut plain_keys: Vec<&String> = a.keys().collect();
+    plain_keys.sort();
+    assert_eq!(keys, plain_keys, "the projection is training-only: the checkpoint keys are the model's");
+    let moved = keys.iter().any(|k| {
+        let d = (&a[*k] - &b[*k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        k.starts_with("layers.") && d > 1e-4
+    });
+    assert!(moved, "the auxiliary loss left the encoder as it was");
+    assert!(StudentClassifier::load(dir.join("sd")).is_ok());
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -9,6 +9,7 @@
 
 pub mod plots;
 pub mod reference;
+pub mod sentence;
 pub mod vocab;
 
 use crate::classify::student::{
@@ -21,7 +22,7 @@ use crate::features::lexical::{LexicalConfig, LexicalEncoder};
 use crate::features::summary::AcousticSummary;
 use crate::features::text::robot_words;
 use candle_core::{DType, Device, Tensor, D};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
+use candle_nn::{linear, Module, Optimizer, VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -116,6 +117,16 @@ pub struct TrainConfig {
     /// Add the linear bag-of-tokens head beside the encoder (`ModelConfig::lexical_head`).
     #[serde(default)]
     pub lexical_head: bool,
+    /// A pretrained sentence encoder's folder (all-MiniLM-L6-v2: `config.json`,
+    /// `tokenizer.json`, `model.safetensors`) whose embeddings of the user's words are an
+    /// auxiliary training target (see `sentence_distill`).
+    #[serde(default)]
+    pub sentence_teacher: Option<PathBuf>,
+    /// Weight of the auxiliary loss that regresses the student's pooled user-token states,
+    /// through a training-only projection, onto the standardised `sentence_teacher` embedding of
+    /// the clean user words (the same target for the noisy and unmarked copies). 0 disables.
+    #[serde(default)]
+    pub sentence_distill: f64,
     /// The parts of the interruption the model sees (`[inputs]`: `user_words`, `unsaid_words`,
     /// `timing`; all on by default), for ablations; written into `config.json`.
     #[serde(default)]
@@ -150,6 +161,12 @@ impl TrainConfig {
         }
         if self.asr_noise_copies == 0 {
             return Err("asr_noise_copies = 0: at least one noisy copy".into());
+        }
+        if !(self.sentence_distill >= 0.0 && self.sentence_distill.is_finite()) {
+            return Err(format!("sentence_distill = {}: the weight must be 0 or more", self.sentence_distill));
+        }
+        if self.sentence_distill > 0.0 && self.sentence_teacher.is_none() {
+            return Err("sentence_distill without sentence_teacher: name the sentence encoder's folder".into());
         }
         Ok(())
     }
@@ -542,6 +559,28 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         named.into_iter().map(|(_, v)| v.clone()).collect()
     };
     let ema_vars: Vec<candle_core::Var> = if cfg.ema_on() { trained.clone() } else { Vec::new() };
+    // the auxiliary sentence-embedding target and its training-only projection (not saved)
+    let aux_map = VarMap::new();
+    let sentence = match (&cfg.sentence_teacher, cfg.sentence_distill > 0.0) {
+        (Some(dir), true) => {
+            let texts: Vec<&str> = train_cases.iter().map(|c| c.user_text.as_str()).collect();
+            let targets = sentence::sentence_targets(dir, &texts)?;
+            let proj = linear(
+                cfg.hidden,
+                targets.dim,
+                VarBuilder::from_varmap(&aux_map, DType::F32, &dev).pp("sentence_proj"),
+            )?;
+            init_weights(&aux_map, cfg.seed ^ 0x5e47)?;
+            Some((targets, proj))
+        }
+        _ => None,
+    };
+    let trained: Vec<candle_core::Var> = {
+        let data = aux_map.data().lock().expect("varmap lock");
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        trained.into_iter().chain(names.into_iter().map(|k| data[k].clone())).collect()
+    };
     let mut ema: Vec<Tensor> = ema_vars.iter().map(|v| v.as_tensor().detach().copy()).collect::<Result<_, _>>()?;
     let mut opt = candle_nn::AdamW::new(
         trained,
@@ -593,7 +632,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
                 })
                 .collect();
             let batch = make_batch(&examples, &mcfg, enc.pad, &dev)?;
-            let logits = model.forward_t(
+            let (logits, states) = model.forward_states_t(
                 &batch,
                 Some(crate::classify::student::model::DropoutRng { p: cfg.dropout, rng: &mut drop_rng }),
             )?;
@@ -612,7 +651,23 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
             let distill = (soft * &logp)?.sum(1)?.mean(0)?.neg()?;
             let ce = ((hard.clone() * &logp)?.sum_all()? / hard.sum_all()?)?.neg()?;
             let loss = ((distill * cfg.distill_weight)? + (ce * (1.0 - cfg.distill_weight))?)?;
-            opt.backward_step(&loss)?;
+            match &sentence {
+                Some((targets, proj)) => {
+                    // the mean of the final states over the user's tokens ([CLS], words, [SEP]: type 0)
+                    let (b, l) = batch.ids.dims2()?;
+                    let user: Vec<f32> = examples
+                        .iter()
+                        .flat_map(|e| (0..l).map(|j| if e.type_ids.get(j) == Some(&0) { 1.0 } else { 0.0 }))
+                        .collect();
+                    let user = Tensor::from_vec(user, (b, l, 1), &dev)?;
+                    let pooled = states.narrow(1, 0, l)?.broadcast_mul(&user)?.sum(1)?.broadcast_div(&user.sum(1)?)?;
+                    let target: Vec<f32> = chunk.iter().flat_map(|&i| targets.rows[i].iter().copied()).collect();
+                    let target = Tensor::from_vec(target, (b, targets.dim), &dev)?;
+                    let mse = (proj.forward(&pooled)? - target)?.sqr()?.mean_all()?;
+                    opt.backward_step(&(&loss + (mse * cfg.sentence_distill)?)?)?;
+                }
+                None => opt.backward_step(&loss)?,
+            }
             if cfg.ema_on() {
                 // warm-up of the average: early steps weigh the young weights less
                 let d = cfg.ema.min((1 + step) as f64 / (10 + step) as f64);
@@ -883,6 +938,17 @@ pub fn model_card(
                     "Dev scoring, epoch selection and the saved weights use an exponential moving average of \
                      the weights (decay {}, updated every step). ",
                     cfg.ema
+                ));
+            }
+            if let (Some(dir), true) = (&cfg.sentence_teacher, cfg.sentence_distill > 0.0) {
+                aug.push_str(&format!(
+                    "An auxiliary loss (weight {}) regresses the mean of the final states over the user's tokens, \
+                     through a training-only projection, onto the standardised sentence embedding of the clean \
+                     user words by the pretrained encoder in `{}` (its masked mean of final states; the same \
+                     target for the noisy and unmarked copies); the train loss below is the classification \
+                     loss alone. ",
+                    cfg.sentence_distill,
+                    dir.display()
                 ));
             }
             aug

@@ -239,6 +239,22 @@ impl MiniLm {
         let pooled = x.broadcast_mul(&m)?.sum(1)?.broadcast_div(&m.sum(1)?)?;
         self.head.forward(&dropout(&pooled, &mut d)?)
     }
+
+    /// The masked mean of the final states `[B, hidden]` (the sentence embedding of
+    /// all-MiniLM-L6-v2 before its normalisation), without dropout.
+    pub fn pooled(&self, ids: &Tensor, types: &Tensor, mask: &Tensor) -> CResult<Tensor> {
+        let (_, l) = ids.dims2()?;
+        let pos = Tensor::arange(0u32, l as u32, ids.device())?;
+        let x =
+            self.words.forward(ids)?.broadcast_add(&self.positions.forward(&pos)?)?.add(&self.types.forward(types)?)?;
+        let bias = ((mask - 1.0)? * 1e9)?.unsqueeze(1)?.unsqueeze(1)?;
+        let mut x = self.embed_norm.forward(&x)?;
+        for layer in &self.layers {
+            x = layer.forward(&x, &bias, &mut None)?;
+        }
+        let m = mask.unsqueeze(2)?;
+        x.broadcast_mul(&m)?.sum(1)?.broadcast_div(&m.sum(1)?)
+    }
 }
 
 /// A batch of reference inputs: ids, types (0 user, 1 robot), mask.

@@ -201,7 +201,13 @@ impl Student {
     }
 
     /// Logits, with seeded dropout when training.
-    pub fn forward_t(&self, batch: &Batch, mut d: Option<DropoutRng<'_>>) -> Result<Tensor> {
+    pub fn forward_t(&self, batch: &Batch, d: Option<DropoutRng<'_>>) -> Result<Tensor> {
+        Ok(self.forward_states_t(batch, d)?.0)
+    }
+
+    /// Logits and the final (normalised) states `[B, S, hidden]`, with seeded dropout when
+    /// training (the states feed training-only auxiliary losses).
+    pub fn forward_states_t(&self, batch: &Batch, mut d: Option<DropoutRng<'_>>) -> Result<(Tensor, Tensor)> {
         let cfg = &self.config;
         let dev = batch.ids.device();
         let (b, l) = batch.ids.dims2()?;
@@ -232,17 +238,18 @@ impl Student {
         let m = keep.unsqueeze(2)?; // [B, S, 1]
         let pooled = x.broadcast_mul(&m)?.sum(1)?.broadcast_div(&m.sum(1)?)?;
         let logits = self.classifier.forward(&pooled)?;
-        match &self.lexical_head {
-            None => Ok(logits),
+        let logits = match &self.lexical_head {
+            None => logits,
             Some(head) => {
                 // row of each lexical token: type * vocab + id (exact in f32 far beyond any vocabulary)
                 let rows = ((batch.type_ids.to_dtype(DType::F32)? * cfg.vocab_size as f64)?
                     + batch.ids.to_dtype(DType::F32)?)?
                 .to_dtype(DType::U32)?;
                 let bag = head.forward(&rows)?.broadcast_mul(&batch.lex_mask.unsqueeze(2)?)?.sum(1)?; // [B, labels]
-                logits + bag
+                (logits + bag)?
             }
-        }
+        };
+        Ok((logits, x))
     }
 
     /// Calibrated probabilities `[B, labels]`.

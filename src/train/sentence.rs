@@ -1,0 +1,84 @@
+//! Sentence-embedding targets for training: a pretrained sentence encoder's (all-MiniLM-L6-v2)
+//! mean-pooled embedding of each training case's user words, standardised per dimension.
+//!
+//! The student's final states over the user's tokens are pooled, projected by a training-only
+//! linear layer and regressed onto these targets beside the classification loss
+//! (`TrainConfig::sentence_distill`), so that the small encoder learns what a large one knows of
+//! the words' meaning. The projection is not part of the model: inference is unchanged.
+
+use super::reference::ReferenceClassifier;
+use super::TrainError;
+use candle_core::{Device, Tensor};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Longest user transcript, in the teacher's tokens (special tokens included).
+const MAX_TOKENS: usize = 64;
+
+/// One standardised target row per training case.
+pub struct SentenceTargets {
+    pub dim: usize,
+    pub rows: Vec<Vec<f32>>,
+}
+
+/// The targets of `texts` (one per case; duplicates are encoded once) from the MiniLM folder
+/// `dir` (`config.json`, `tokenizer.json`, `model.safetensors`).
+pub fn sentence_targets(dir: &Path, texts: &[&str]) -> Result<SentenceTargets, TrainError> {
+    let teacher = ReferenceClassifier::load(dir)?;
+    let tok = &teacher.encoder.tokenizer;
+    let pad = teacher.encoder.pad;
+    let mut unique: Vec<&str> = texts.to_vec();
+    unique.sort_unstable();
+    unique.dedup();
+    let mut encoded: Vec<(usize, Vec<u32>)> = Vec::with_capacity(unique.len());
+    for (k, text) in unique.iter().enumerate() {
+        let e = tok.encode(*text, true).map_err(|e| TrainError::Other(format!("sentence teacher: {e}")))?;
+        let mut ids = e.get_ids().to_vec();
+        if ids.len() > MAX_TOKENS {
+            let last = ids[ids.len() - 1];
+            ids.truncate(MAX_TOKENS - 1);
+            ids.push(last);
+        }
+        encoded.push((k, ids));
+    }
+    // batches of similar lengths pad least
+    encoded.sort_by_key(|(_, ids)| ids.len());
+    let dim = teacher.model.config.hidden_size;
+    let mut by_text: Vec<Vec<f32>> = vec![Vec::new(); unique.len()];
+    for chunk in encoded.chunks(64) {
+        let b = chunk.len();
+        let l = chunk.iter().map(|(_, ids)| ids.len()).max().unwrap_or(1).max(1);
+        let (mut ids, mut mask) = (vec![pad; b * l], vec![0f32; b * l]);
+        for (i, (_, seq)) in chunk.iter().enumerate() {
+            for (j, &id) in seq.iter().enumerate() {
+                ids[i * l + j] = id;
+                mask[i * l + j] = 1.0;
+            }
+        }
+        let dev = Device::Cpu;
+        let pooled = teacher
+            .model
+            .pooled(
+                &Tensor::from_vec(ids, (b, l), &dev)?,
+                &Tensor::zeros((b, l), candle_core::DType::U32, &dev)?,
+                &Tensor::from_vec(mask, (b, l), &dev)?,
+            )?
+            .to_vec2::<f32>()?;
+        for ((k, _), row) in chunk.iter().zip(pooled) {
+            by_text[*k] = row;
+        }
+    }
+    let index: HashMap<&str, usize> = unique.iter().enumerate().map(|(k, t)| (*t, k)).collect();
+    let mut rows: Vec<Vec<f32>> = texts.iter().map(|t| by_text[index[t]].clone()).collect();
+    // standardise each dimension over the cases
+    let n = rows.len().max(1) as f64;
+    for j in 0..dim {
+        let mean = rows.iter().map(|r| r[j] as f64).sum::<f64>() / n;
+        let var = rows.iter().map(|r| (r[j] as f64 - mean).powi(2)).sum::<f64>() / n;
+        let sd = var.sqrt().max(1e-6);
+        for r in rows.iter_mut() {
+            r[j] = ((r[j] as f64 - mean) / sd) as f32;
+        }
+    }
+    Ok(SentenceTargets { dim, rows })
+}
