@@ -216,6 +216,24 @@ impl MiniLm {
         mut d: Option<DropoutRng<'_>>,
         frozen: usize,
     ) -> CResult<Tensor> {
+        let pooled = self.pooled_t(ids, types, mask, &mut d, frozen)?;
+        self.head.forward(&dropout(&pooled, &mut d)?)
+    }
+
+    /// The masked mean of the final states `[B, hidden]` (the sentence embedding of
+    /// all-MiniLM-L6-v2 before its normalisation), without dropout.
+    pub fn pooled(&self, ids: &Tensor, types: &Tensor, mask: &Tensor) -> CResult<Tensor> {
+        self.pooled_t(ids, types, mask, &mut None, 0)
+    }
+
+    fn pooled_t(
+        &self,
+        ids: &Tensor,
+        types: &Tensor,
+        mask: &Tensor,
+        d: &mut Option<DropoutRng<'_>>,
+        frozen: usize,
+    ) -> CResult<Tensor> {
         let (_, l) = ids.dims2()?;
         let pos = Tensor::arange(0u32, l as u32, ids.device())?;
         let x =
@@ -223,7 +241,7 @@ impl MiniLm {
         let bias = ((mask - 1.0)? * 1e9)?.unsqueeze(1)?.unsqueeze(1)?;
         let mut x = self.embed_norm.forward(&x)?;
         if frozen == 0 {
-            x = dropout(&x, &mut d)?;
+            x = dropout(&x, d)?;
         }
         for (i, layer) in self.layers.iter().enumerate() {
             if i < frozen {
@@ -232,25 +250,8 @@ impl MiniLm {
                     x = x.detach();
                 }
             } else {
-                x = layer.forward(&x, &bias, &mut d)?;
+                x = layer.forward(&x, &bias, d)?;
             }
-        }
-        let m = mask.unsqueeze(2)?;
-        let pooled = x.broadcast_mul(&m)?.sum(1)?.broadcast_div(&m.sum(1)?)?;
-        self.head.forward(&dropout(&pooled, &mut d)?)
-    }
-
-    /// The masked mean of the final states `[B, hidden]` (the sentence embedding of
-    /// all-MiniLM-L6-v2 before its normalisation), without dropout.
-    pub fn pooled(&self, ids: &Tensor, types: &Tensor, mask: &Tensor) -> CResult<Tensor> {
-        let (_, l) = ids.dims2()?;
-        let pos = Tensor::arange(0u32, l as u32, ids.device())?;
-        let x =
-            self.words.forward(ids)?.broadcast_add(&self.positions.forward(&pos)?)?.add(&self.types.forward(types)?)?;
-        let bias = ((mask - 1.0)? * 1e9)?.unsqueeze(1)?.unsqueeze(1)?;
-        let mut x = self.embed_norm.forward(&x)?;
-        for layer in &self.layers {
-            x = layer.forward(&x, &bias, &mut None)?;
         }
         let m = mask.unsqueeze(2)?;
         x.broadcast_mul(&m)?.sum(1)?.broadcast_div(&m.sum(1)?)
