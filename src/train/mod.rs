@@ -171,6 +171,11 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// The sentence encoder's folder when the auxiliary sentence-embedding loss is on.
+    pub fn sentence_teacher_on(&self) -> Option<&Path> {
+        self.sentence_teacher.as_deref().filter(|_| self.sentence_distill > 0.0)
+    }
+
     /// Whether the moving average of the weights is on.
     pub fn ema_on(&self) -> bool {
         self.ema > 0.0 && self.ema < 1.0
@@ -561,8 +566,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
     let ema_vars: Vec<candle_core::Var> = if cfg.ema_on() { trained.clone() } else { Vec::new() };
     // the auxiliary sentence-embedding target and its training-only projection (not saved)
     let aux_map = VarMap::new();
-    let sentence = match (&cfg.sentence_teacher, cfg.sentence_distill > 0.0) {
-        (Some(dir), true) => {
+    let sentence = match cfg.sentence_teacher_on() {
+        Some(dir) => {
             let texts: Vec<&str> = train_cases.iter().map(|c| c.user_text.as_str()).collect();
             let targets = sentence::sentence_targets(dir, &texts)?;
             let proj = linear(
@@ -573,7 +578,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
             init_weights(&aux_map, cfg.seed ^ 0x5e47)?;
             Some((targets, proj))
         }
-        _ => None,
+        None => None,
     };
     let trained: Vec<candle_core::Var> = {
         let data = aux_map.data().lock().expect("varmap lock");
@@ -940,7 +945,7 @@ pub fn model_card(
                     cfg.ema
                 ));
             }
-            if let (Some(dir), true) = (&cfg.sentence_teacher, cfg.sentence_distill > 0.0) {
+            if let Some(dir) = cfg.sentence_teacher_on() {
                 aug.push_str(&format!(
                     "An auxiliary loss (weight {}) regresses the mean of the final states over the user's tokens, \
                      through a training-only projection, onto the standardised sentence embedding of the clean \

@@ -259,7 +259,7 @@ impl MiniLm {
 }
 
 /// A batch of reference inputs: ids, types (0 user, 1 robot), mask.
-fn batch(inputs: &[&ModelInput], pad: u32, dev: &Device) -> CResult<(Tensor, Tensor, Tensor)> {
+pub(super) fn batch(inputs: &[&ModelInput], pad: u32, dev: &Device) -> CResult<(Tensor, Tensor, Tensor)> {
     let b = inputs.len();
     let l = inputs.iter().map(|e| e.ids.len()).max().unwrap_or(1).max(1);
     let (mut ids, mut types, mut mask) = (vec![pad; b * l], vec![0u32; b * l], vec![0f32; b * l]);

@@ -6,9 +6,10 @@
 //! (`TrainConfig::sentence_distill`), so that the small encoder learns what a large one knows of
 //! the words' meaning. The projection is not part of the model: inference is unchanged.
 
-use super::reference::ReferenceClassifier;
+use super::reference::{batch, ReferenceClassifier};
 use super::TrainError;
-use candle_core::{Device, Tensor};
+use crate::classify::student::ModelInput;
+use candle_core::Device;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -30,7 +31,7 @@ pub fn sentence_targets(dir: &Path, texts: &[&str]) -> Result<SentenceTargets, T
     let mut unique: Vec<&str> = texts.to_vec();
     unique.sort_unstable();
     unique.dedup();
-    let mut encoded: Vec<(usize, Vec<u32>)> = Vec::with_capacity(unique.len());
+    let mut encoded: Vec<(usize, ModelInput)> = Vec::with_capacity(unique.len());
     for (k, text) in unique.iter().enumerate() {
         let e = tok.encode(*text, true).map_err(|e| TrainError::Other(format!("sentence teacher: {e}")))?;
         let mut ids = e.get_ids().to_vec();
@@ -39,31 +40,17 @@ pub fn sentence_targets(dir: &Path, texts: &[&str]) -> Result<SentenceTargets, T
             ids.truncate(MAX_TOKENS - 1);
             ids.push(last);
         }
-        encoded.push((k, ids));
+        let type_ids = vec![0; ids.len()];
+        encoded.push((k, ModelInput { ids, type_ids, timing: Vec::new(), acoustic: None }));
     }
     // batches of similar lengths pad least
-    encoded.sort_by_key(|(_, ids)| ids.len());
+    encoded.sort_by_key(|(_, e)| e.ids.len());
     let dim = teacher.model.config.hidden_size;
     let mut by_text: Vec<Vec<f32>> = vec![Vec::new(); unique.len()];
     for chunk in encoded.chunks(64) {
-        let b = chunk.len();
-        let l = chunk.iter().map(|(_, ids)| ids.len()).max().unwrap_or(1).max(1);
-        let (mut ids, mut mask) = (vec![pad; b * l], vec![0f32; b * l]);
-        for (i, (_, seq)) in chunk.iter().enumerate() {
-            for (j, &id) in seq.iter().enumerate() {
-                ids[i * l + j] = id;
-                mask[i * l + j] = 1.0;
-            }
-        }
-        let dev = Device::Cpu;
-        let pooled = teacher
-            .model
-            .pooled(
-                &Tensor::from_vec(ids, (b, l), &dev)?,
-                &Tensor::zeros((b, l), candle_core::DType::U32, &dev)?,
-                &Tensor::from_vec(mask, (b, l), &dev)?,
-            )?
-            .to_vec2::<f32>()?;
+        let inputs: Vec<&ModelInput> = chunk.iter().map(|(_, e)| e).collect();
+        let (ids, types, mask) = batch(&inputs, pad, &Device::Cpu)?;
+        let pooled = teacher.model.pooled(&ids, &types, &mask)?.to_vec2::<f32>()?;
         for ((k, _), row) in chunk.iter().zip(pooled) {
             by_text[*k] = row;
         }
