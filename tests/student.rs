@@ -68,6 +68,8 @@ fn tiny_config(dir: &Path) -> TrainConfig {
         ema: 0.99,
         question_dropout: 0.5,
         freeze_token_embeddings: false,
+        learned_projection: false,
+        head_projection: false,
         lexical_head: true,
         sentence_teacher: None,
         sentence_distill: 0.0,
@@ -315,6 +317,17 @@ fn train_config_ranges_are_checked_and_the_error_names_the_file() {
         ("asr_noise = 0.15", "asr_noise = 0.15\nasr_noise_copies = 0", "asr_noise_copies"),
         ("sentence_teacher = \"data/cache/all-minilm-l6-v2\"\n", "", "sentence_teacher"),
         ("sentence_distill = 0.5", "sentence_distill = -1.0", "sentence_distill"),
+        (
+            "init_embeddings = \"data/cache/all-minilm-l6-v2/model.safetensors\"\n",
+            "learned_projection = true\n",
+            "init_embeddings",
+        ),
+        (
+            "lexical_head = true",
+            "lexical_head = true\nlearned_projection = true\nfreeze_token_embeddings = true",
+            "freeze",
+        ),
+        ("lexical_head = true", "lexical_head = false\nhead_projection = true", "head_projection"),
     ] {
         assert_eq!(text.matches(from).count(), 1, "{from}");
         let path = dir.join("bad.toml");
@@ -365,5 +378,76 @@ fn sentence_distill_trains_the_user_states_and_saves_no_projection() {
     });
     assert!(moved, "the auxiliary loss left the encoder as it was");
     assert!(StudentClassifier::load(dir.join("sd")).is_ok());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn learned_projection_moves_the_rows_training_never_shows_and_saves_one_table() {
+    let dir = std::env::temp_dir().join(format!("bargein-projection-{}", std::process::id()));
+    let bert = dir.join("bert");
+    tiny_bert(&bert);
+    tiny_data(&dir);
+    let emb = bert.join("model.safetensors");
+    // without weight decay (or the average), a row no training input uses keeps its first value in a
+    // free table
+    let plain = bargein::train::TrainConfig {
+        epochs: 2,
+        weight_decay: 0.0,
+        ema: 0.0,
+        init_embeddings: Some(emb.clone()),
+        ..tiny_config(&dir)
+    };
+    let learned = bargein::train::TrainConfig { learned_projection: true, head_projection: true, ..plain.clone() };
+    train(&plain, &dir.join("plain"), |_| {}).unwrap();
+    let report = train(&learned, &dir.join("learned"), |_| {}).unwrap();
+    let best = report.epochs.iter().map(|e| e.dev_accuracy).fold(0.0, f64::max);
+    assert!(best > 0.3, "dev accuracy {best} (chance 0.25)");
+    // the first table, as both runs start from it
+    let cases = read_cases(dir.join("train.jsonl")).unwrap();
+    let texts: Vec<String> = cases.iter().flat_map(|c| [c.robot_text.clone(), c.user_text.clone()]).collect();
+    let base = std::fs::read_to_string(root().join("models/minilm-l6-tokenizer/tokenizer.json")).unwrap();
+    let (_, kept) = bargein::train::vocab::prune(&base, &texts).unwrap();
+    let varmap = candle_nn::VarMap::new();
+    varmap
+        .get(
+            (kept.len(), 32),
+            "embeddings.tokens.weight",
+            candle_nn::Init::Const(0.0),
+            candle_core::DType::F32,
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+    bargein::train::init_from_pretrained(&varmap, &emb, &kept, 32, plain.seed).unwrap();
+    let first = varmap.data().lock().unwrap()["embeddings.tokens.weight"].as_tensor().to_vec2::<f32>().unwrap();
+    let load = |d: &str| {
+        candle_core::safetensors::load(dir.join(d).join("model.safetensors"), &candle_core::Device::Cpu).unwrap()
+    };
+    let (a, b) = (load("plain"), load("learned"));
+    let mut keys: Vec<&String> = b.keys().collect();
+    keys.sort();
+    let mut plain_keys: Vec<&String> = a.keys().collect();
+    plain_keys.sort();
+    assert_eq!(keys, plain_keys, "the projection is folded into the table: the checkpoint keys are the model's");
+    let (ta, tb) = (
+        a["embeddings.tokens.weight"].to_vec2::<f32>().unwrap(),
+        b["embeddings.tokens.weight"].to_vec2::<f32>().unwrap(),
+    );
+    let unseen: Vec<usize> = (0..first.len()).filter(|&i| ta[i] == first[i]).collect();
+    assert!(!unseen.is_empty() && unseen.len() < first.len() / 2, "{} of {} rows unused", unseen.len(), first.len());
+    let moved = |i: usize| tb[i].iter().zip(&first[i]).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    let still = unseen.iter().filter(|&&i| moved(i) < 1e-4).count();
+    assert_eq!(still, 0, "{still} of {} unused rows did not move with the projection", unseen.len());
+    // the head starts at zero: its unused rows stay there in a free head, and score by the
+    // pretrained rows with the head's projection
+    let (ha, hb) =
+        (a["lexical_head.weight"].to_vec2::<f32>().unwrap(), b["lexical_head.weight"].to_vec2::<f32>().unwrap());
+    let v = first.len();
+    for &i in &unseen {
+        for seg in 0..3 {
+            assert!(ha[seg * v + i].iter().all(|&x| x == 0.0), "free head row {i}, segment {seg} moved");
+            assert!(hb[seg * v + i].iter().any(|&x| x.abs() > 1e-5), "projected head row {i}, segment {seg} is zero");
+        }
+    }
+    assert!(StudentClassifier::load(dir.join("learned")).is_ok());
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -8,6 +8,7 @@
 //! fitted on dev (NLL) and the model directory is written atomically.
 
 pub mod plots;
+pub mod projection;
 pub mod reference;
 pub mod sentence;
 pub mod vocab;
@@ -114,6 +115,20 @@ pub struct TrainConfig {
     /// training them: the largest block of parameters, and the one a small corpus overfits.
     #[serde(default)]
     pub freeze_token_embeddings: bool,
+    /// With `init_embeddings`: train the token embeddings as the frozen pretrained rows (centred)
+    /// times a learned projection to `hidden`, plus a learned per-token residual that starts at
+    /// zero, instead of as one free table. The projection is shared by every token, so what the
+    /// frequent words teach it moves the rare and unseen ones too. It starts as the random
+    /// projection (the same first model); the saved model holds the folded table, so its keys,
+    /// size and speed do not change.
+    #[serde(default)]
+    pub learned_projection: bool,
+    /// With `init_embeddings` and `lexical_head`: train the lexical head's rows as the frozen
+    /// centred pretrained rows times a learned projection to the four logits (one per segment,
+    /// starting at zero), plus the head's own rows as a residual, so that a word the corpus
+    /// hardly has still scores by what it resembles. Folded into `lexical_head.weight` when saved.
+    #[serde(default)]
+    pub head_projection: bool,
     /// Add the linear bag-of-tokens head beside the encoder (`ModelConfig::lexical_head`).
     #[serde(default)]
     pub lexical_head: bool,
@@ -164,6 +179,19 @@ impl TrainConfig {
         }
         if !(self.sentence_distill >= 0.0 && self.sentence_distill.is_finite()) {
             return Err(format!("sentence_distill = {}: the weight must be 0 or more", self.sentence_distill));
+        }
+        if self.learned_projection && self.init_embeddings.is_none() {
+            return Err("learned_projection without init_embeddings: it projects the pretrained rows".into());
+        }
+        if self.learned_projection && self.freeze_token_embeddings {
+            return Err(
+                "learned_projection with freeze_token_embeddings: the projection and residual are trained".into()
+            );
+        }
+        if self.head_projection && !(self.init_embeddings.is_some() && self.lexical_head) {
+            return Err("head_projection without init_embeddings and lexical_head: it projects the pretrained \
+                        rows onto the lexical head"
+                .into());
         }
         if self.sentence_distill > 0.0 && self.sentence_teacher.is_none() {
             return Err("sentence_distill without sentence_teacher: name the sentence encoder's folder".into());
@@ -348,6 +376,30 @@ pub fn init_from_pretrained(
     hidden: usize,
     seed: u64,
 ) -> Result<(), TrainError> {
+    let (rows, proj) = pretrained_rows(path, kept, hidden, seed)?;
+    let projected = rows.matmul(&proj)?;
+    let centred = projected.broadcast_sub(&projected.mean_keepdim(0)?)?;
+    let std = centred.sqr()?.mean_all()?.sqrt()?.to_scalar::<f32>()?;
+    let scaled = (centred / std.max(1e-6) as f64)?;
+    let data = varmap.data().lock().expect("varmap lock");
+    data["embeddings.tokens.weight"].set(&scaled)?;
+    Ok(())
+}
+
+/// For `learned_projection`: the pretrained rows of the kept vocabulary, centred (`[V, width]`,
+/// frozen), and the projection `[width, hidden]` that starts training, the random projection
+/// of [`init_from_pretrained`] with its scale folded in (so the first table is the same).
+pub fn projection_start(path: &Path, kept: &[u32], hidden: usize, seed: u64) -> Result<(Tensor, Tensor), TrainError> {
+    let (rows, proj) = pretrained_rows(path, kept, hidden, seed)?;
+    let centred_rows = rows.broadcast_sub(&rows.mean_keepdim(0)?)?;
+    let projected = centred_rows.matmul(&proj)?;
+    let std = projected.sqr()?.mean_all()?.sqrt()?.to_scalar::<f32>()?;
+    Ok((centred_rows, (proj / std.max(1e-6) as f64)?))
+}
+
+/// The pretrained word embeddings' rows of `kept` (`[V, width]`) and the seeded Gaussian
+/// projection `[width, hidden]`.
+fn pretrained_rows(path: &Path, kept: &[u32], hidden: usize, seed: u64) -> Result<(Tensor, Tensor), TrainError> {
     let tensors = candle_core::safetensors::load(path, &Device::Cpu)
         .map_err(|e| TrainError::Config { path: path.into(), reason: e.to_string() })?;
     let emb =
@@ -365,14 +417,7 @@ pub fn init_from_pretrained(
             (-2.0 * u1.ln()).sqrt() * (2.0 * std::f32::consts::PI * u2).cos()
         })
         .collect();
-    let proj = Tensor::from_vec(proj, (width, hidden), &Device::Cpu)?;
-    let projected = rows.matmul(&proj)?;
-    let centred = projected.broadcast_sub(&projected.mean_keepdim(0)?)?;
-    let std = centred.sqr()?.mean_all()?.sqrt()?.to_scalar::<f32>()?;
-    let scaled = (centred / std.max(1e-6) as f64)?;
-    let data = varmap.data().lock().expect("varmap lock");
-    data["embeddings.tokens.weight"].set(&scaled)?;
-    Ok(())
+    Ok((rows, Tensor::from_vec(proj, (width, hidden), &Device::Cpu)?))
 }
 
 fn fan_in_of(data: &HashMap<String, candle_core::Var>, bias_name: &str) -> usize {
@@ -554,6 +599,18 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         init_from_pretrained(&varmap, path, &kept_ids, cfg.hidden, cfg.seed)?;
     }
     let parameters: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+    // learned_projection / head_projection: frozen centred pretrained rows, trained projections
+    // (training only, averaged with the rest) and the student's own tables as the residuals
+    let projections = match &cfg.init_embeddings {
+        Some(path) if cfg.learned_projection || cfg.head_projection => {
+            let (rows, start) = projection_start(path, &kept_ids, cfg.hidden, cfg.seed)?;
+            let data = varmap.data().lock().expect("varmap lock");
+            let tokens = Some(data["embeddings.tokens.weight"].clone()).filter(|_| cfg.learned_projection);
+            let head = data.get("lexical_head.weight").cloned().filter(|_| cfg.head_projection);
+            Some(projection::Projections::new(rows, tokens.map(|t| (t, &start)), head, mcfg.labels)?)
+        }
+        _ => None,
+    };
     let trained: Vec<candle_core::Var> = {
         let data = varmap.data().lock().expect("varmap lock");
         let mut named: Vec<(&String, &candle_core::Var)> = data
@@ -561,7 +618,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
             .filter(|(k, _)| !(cfg.freeze_token_embeddings && k.as_str() == "embeddings.tokens.weight"))
             .collect();
         named.sort_by(|a, b| a.0.cmp(b.0));
-        named.into_iter().map(|(_, v)| v.clone()).collect()
+        named.into_iter().map(|(_, v)| v.clone()).chain(projections.iter().flat_map(|p| p.vars())).collect()
     };
     let ema_vars: Vec<candle_core::Var> = if cfg.ema_on() { trained.clone() } else { Vec::new() };
     // the auxiliary sentence-embedding target and its training-only projection (not saved)
@@ -637,8 +694,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
                 })
                 .collect();
             let batch = make_batch(&examples, &mcfg, enc.pad, &dev)?;
-            let (logits, states) = model.forward_states_t(
+            let offsets = projections.as_ref().map(|p| p.offsets(&batch)).transpose()?;
+            let (logits, states) = model.forward_states_with(
                 &batch,
+                offsets.as_ref().map(|o| o.as_offsets()).unwrap_or_default(),
                 Some(crate::classify::student::model::DropoutRng { p: cfg.dropout, rng: &mut drop_rng }),
             )?;
             let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
@@ -690,6 +749,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         for (v, e) in ema_vars.iter().zip(&ema) {
             v.set(e)?;
         }
+        // with the projections, dev (and a snapshot) see the folded tables: residual + rows . projection
+        let residuals = projections.as_ref().map(|p| p.fold()).transpose()?;
         let dev_refs: Vec<&ModelInput> = dev_text.iter().collect();
         let dev_audio_refs: Vec<&ModelInput> = dev_audio.iter().collect();
         let (f1_text, acc_text) = scores(&predict(&model, &dev_refs, enc.pad, 1.0)?, &dev_labels);
@@ -721,7 +782,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
                 break;
             }
         }
-        // training goes on from the raw weights
+        // training goes on from the raw weights (and the residual tables, unfolded)
+        if let (Some(p), Some(r)) = (&projections, residuals) {
+            p.unfold(r)?;
+        }
         for (v, r) in ema_vars.iter().zip(&raw) {
             v.set(r)?;
         }
@@ -867,8 +931,28 @@ pub fn model_card(
             Some(p) => format!(
                 "Token embeddings initialised from the pretrained word embeddings in `{}` (rows of the kept \
                  vocabulary, a fixed seeded random projection to the model width), everything else from a seeded \
-                 initialisation.",
-                p.display()
+                 initialisation.{}",
+                p.display(),
+                match (cfg.learned_projection, cfg.head_projection && cfg.lexical_head) {
+                    (true, false) => {
+                        " The token embeddings were trained as those rows (frozen, centred) times a learned \
+                         projection that starts as the random one, plus a learned per-token residual that starts \
+                         at zero; the saved table is the two folded together."
+                    }
+                    (true, true) => {
+                        " The token embeddings were trained as those rows (frozen, centred) times a learned \
+                         projection that starts as the random one, plus a learned per-token residual that starts \
+                         at zero, and the lexical head's rows as the same pretrained rows times a learned \
+                         projection to the four logits per segment (starting at zero) plus their own residual; \
+                         the saved tables are the sums, folded."
+                    }
+                    (false, true) => {
+                        " The lexical head's rows were trained as those rows (frozen, centred) times a learned \
+                         projection to the four logits per segment (starting at zero) plus their own residual; \
+                         the saved head is the sum, folded."
+                    }
+                    (false, false) => "",
+                }
             ),
             None => "Trained from scratch (seeded initialisation).".to_string(),
         },

@@ -139,6 +139,15 @@ impl Layer {
     }
 }
 
+/// Training-time additions to the lexical tables' rows (see [`Student::forward_states_with`]).
+#[derive(Clone, Copy, Default)]
+pub struct Offsets<'a> {
+    /// `[B, L, hidden]`, added to the token embeddings.
+    pub tokens: Option<&'a Tensor>,
+    /// `[B, L, labels]`, added to the lexical head's rows.
+    pub head: Option<&'a Tensor>,
+}
+
 /// The student network.
 pub struct Student {
     pub config: ModelConfig,
@@ -207,16 +216,28 @@ impl Student {
 
     /// Logits and the final (normalised) states `[B, S, hidden]`, with seeded dropout when
     /// training (the states feed training-only auxiliary losses).
-    pub fn forward_states_t(&self, batch: &Batch, mut d: Option<DropoutRng<'_>>) -> Result<(Tensor, Tensor)> {
+    pub fn forward_states_t(&self, batch: &Batch, d: Option<DropoutRng<'_>>) -> Result<(Tensor, Tensor)> {
+        self.forward_states_with(batch, Offsets::default(), d)
+    }
+
+    /// [`Student::forward_states_t`] with `offsets` added to what the tables give: training's
+    /// way in for rows computed outside them (`learned_projection`, `head_projection`), which
+    /// the saved model then holds folded into the tables.
+    pub fn forward_states_with(
+        &self,
+        batch: &Batch,
+        offsets: Offsets<'_>,
+        mut d: Option<DropoutRng<'_>>,
+    ) -> Result<(Tensor, Tensor)> {
         let cfg = &self.config;
         let dev = batch.ids.device();
         let (b, l) = batch.ids.dims2()?;
         let pos = Tensor::arange(0u32, l as u32, dev)?;
-        let lex = self
-            .tokens
-            .forward(&batch.ids)?
-            .broadcast_add(&self.positions.forward(&pos)?)?
-            .add(&self.types.forward(&batch.type_ids)?)?;
+        let mut tokens = self.tokens.forward(&batch.ids)?;
+        if let Some(offset) = offsets.tokens {
+            tokens = (tokens + offset)?;
+        }
+        let lex = tokens.broadcast_add(&self.positions.forward(&pos)?)?.add(&self.types.forward(&batch.type_ids)?)?;
         let t_type = self.types.forward(&Tensor::new(&[3u32], dev)?)?; // [1, d]
         let timing = self.timing.forward(&batch.timing)?.broadcast_add(&t_type)?.unsqueeze(1)?; // [B,1,d]
         let a_types: Vec<u32> = (0..cfg.acoustic_tokens as u32).map(|k| 4 + k).collect();
@@ -245,7 +266,11 @@ impl Student {
                 let rows = ((batch.type_ids.to_dtype(DType::F32)? * cfg.vocab_size as f64)?
                     + batch.ids.to_dtype(DType::F32)?)?
                 .to_dtype(DType::U32)?;
-                let bag = head.forward(&rows)?.broadcast_mul(&batch.lex_mask.unsqueeze(2)?)?.sum(1)?; // [B, labels]
+                let mut per_token = head.forward(&rows)?; // [B, L, labels]
+                if let Some(offset) = offsets.head {
+                    per_token = (per_token + offset)?;
+                }
+                let bag = per_token.broadcast_mul(&batch.lex_mask.unsqueeze(2)?)?.sum(1)?; // [B, labels]
                 (logits + bag)?
             }
         };
