@@ -70,6 +70,7 @@ fn tiny_config(dir: &Path) -> TrainConfig {
         freeze_token_embeddings: false,
         learned_projection: false,
         head_projection: false,
+        residual_weight_decay: None,
         lexical_head: true,
         sentence_teacher: None,
         sentence_distill: 0.0,
@@ -328,6 +329,7 @@ fn train_config_ranges_are_checked_and_the_error_names_the_file() {
             "freeze",
         ),
         ("lexical_head = true", "lexical_head = false\nhead_projection = true", "head_projection"),
+        ("lexical_head = true", "lexical_head = true\nresidual_weight_decay = -1.0", "residual_weight_decay"),
     ] {
         assert_eq!(text.matches(from).count(), 1, "{from}");
         let path = dir.join("bad.toml");
@@ -449,5 +451,12 @@ fn learned_projection_moves_the_rows_training_never_shows_and_saves_one_table() 
         }
     }
     assert!(StudentClassifier::load(dir.join("learned")).is_ok());
+    // a decay of the residual tables of their own acts on them, and on nothing the optimiser
+    // does not hold: the same seed gives another table
+    let decayed = bargein::train::TrainConfig { residual_weight_decay: Some(50.0), ..learned.clone() };
+    train(&decayed, &dir.join("decayed"), |_| {}).unwrap();
+    let c = load("decayed");
+    let change = |k: &str| (&b[k] - &c[k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(change("embeddings.tokens.weight") > 1e-3 && change("lexical_head.weight") > 1e-4);
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -129,6 +129,12 @@ pub struct TrainConfig {
     /// hardly has still scores by what it resembles. Folded into `lexical_head.weight` when saved.
     #[serde(default)]
     pub head_projection: bool,
+    /// With `learned_projection` or `head_projection`: the weight decay of the residual tables
+    /// (the rest keeps `weight_decay`). A stronger pull to zero makes each token lean on its
+    /// projected pretrained row unless the corpus shows it often enough to differ. Unset: the
+    /// residuals decay like everything else.
+    #[serde(default)]
+    pub residual_weight_decay: Option<f64>,
     /// Add the linear bag-of-tokens head beside the encoder (`ModelConfig::lexical_head`).
     #[serde(default)]
     pub lexical_head: bool,
@@ -192,6 +198,16 @@ impl TrainConfig {
             return Err("head_projection without init_embeddings and lexical_head: it projects the pretrained \
                         rows onto the lexical head"
                 .into());
+        }
+        if let Some(d) = self.residual_weight_decay {
+            if !(d >= 0.0 && d.is_finite()) {
+                return Err(format!("residual_weight_decay = {d}: the decay must be 0 or more"));
+            }
+            if !(self.learned_projection || self.head_projection) {
+                return Err("residual_weight_decay without learned_projection or head_projection: there is no \
+                            residual table"
+                    .into());
+            }
         }
         if self.sentence_distill > 0.0 && self.sentence_teacher.is_none() {
             return Err("sentence_distill without sentence_teacher: name the sentence encoder's folder".into());
@@ -420,6 +436,17 @@ fn pretrained_rows(path: &Path, kept: &[u32], hidden: usize, seed: u64) -> Resul
     Ok((rows, Tensor::from_vec(proj, (width, hidden), &Device::Cpu)?))
 }
 
+/// One backward pass and a step of each optimiser (the second one, when there is one, holds
+/// variables of its own).
+fn step_all(opt: &mut candle_nn::AdamW, other: Option<&mut candle_nn::AdamW>, loss: &Tensor) -> Result<(), TrainError> {
+    let grads = loss.backward()?;
+    opt.step(&grads)?;
+    if let Some(o) = other {
+        o.step(&grads)?;
+    }
+    Ok(())
+}
+
 fn fan_in_of(data: &HashMap<String, candle_core::Var>, bias_name: &str) -> usize {
     let w = bias_name.trim_end_matches("bias").to_string() + "weight";
     data.get(&w).map_or(1, |v| *v.shape().dims().last().unwrap_or(&1))
@@ -644,10 +671,25 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         trained.into_iter().chain(names.into_iter().map(|k| data[k].clone())).collect()
     };
     let mut ema: Vec<Tensor> = ema_vars.iter().map(|v| v.as_tensor().detach().copy()).collect::<Result<_, _>>()?;
+    // residual_weight_decay: the residual tables get an optimiser of their own (AdamW is per
+    // variable, so the split changes nothing else)
+    let residual_vars: Vec<candle_core::Var> = match (&projections, cfg.residual_weight_decay) {
+        (Some(p), Some(_)) => p.residuals(),
+        _ => Vec::new(),
+    };
+    let is_residual = |v: &candle_core::Var| residual_vars.iter().any(|r| r.as_tensor().id() == v.as_tensor().id());
+    let (residual_trained, trained): (Vec<_>, Vec<_>) = trained.into_iter().partition(|v| is_residual(v));
     let mut opt = candle_nn::AdamW::new(
         trained,
         candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: cfg.weight_decay, ..Default::default() },
     )?;
+    let mut residual_opt = match cfg.residual_weight_decay {
+        Some(decay) if !residual_trained.is_empty() => Some(candle_nn::AdamW::new(
+            residual_trained,
+            candle_nn::ParamsAdamW { lr: cfg.lr, weight_decay: decay, ..Default::default() },
+        )?),
+        _ => None,
+    };
     let weights = class_weights(&train_cases, cfg.class_weighting);
     let class_w = Tensor::new(&weights, &dev)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed);
@@ -676,6 +718,9 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
                 cfg.lr * (1.0 - (step - warmup) as f64 / (total - warmup).max(1) as f64).max(0.02)
             };
             opt.set_learning_rate(lr);
+            if let Some(o) = residual_opt.as_mut() {
+                o.set_learning_rate(lr);
+            }
             let examples: Vec<&ModelInput> = chunk
                 .iter()
                 .map(|&i| {
@@ -728,9 +773,9 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
                     let target: Vec<f32> = chunk.iter().flat_map(|&i| targets.rows[i].iter().copied()).collect();
                     let target = Tensor::from_vec(target, (b, targets.dim), &dev)?;
                     let mse = (proj.forward(&pooled)? - target)?.sqr()?.mean_all()?;
-                    opt.backward_step(&(&loss + (mse * cfg.sentence_distill)?)?)?;
+                    step_all(&mut opt, residual_opt.as_mut(), &(&loss + (mse * cfg.sentence_distill)?)?)?;
                 }
-                None => opt.backward_step(&loss)?,
+                None => step_all(&mut opt, residual_opt.as_mut(), &loss)?,
             }
             if cfg.ema_on() {
                 // warm-up of the average: early steps weigh the young weights less

@@ -72,6 +72,11 @@ impl Projections {
         self.tokens.iter().chain(&self.head).map(|(p, _)| p.clone()).collect()
     }
 
+    /// The residual tables (the student's own, trained beside the projections).
+    pub fn residuals(&self) -> Vec<Var> {
+        self.tokens.iter().chain(&self.head).map(|(_, t)| t.clone()).collect()
+    }
+
     /// The rows' contributions for `batch`.
     pub fn offsets(&self, batch: &Batch) -> Result<StepOffsets> {
         let (b, l) = batch.ids.dims2()?;
