@@ -309,6 +309,7 @@ fn train_config_ranges_are_checked_and_the_error_names_the_file() {
     assert!(shipped.ema_on() && (shipped.ema - 0.998).abs() < 1e-12, "ema {}", shipped.ema);
     assert_eq!(shipped.asr_noise_copies, 1);
     assert_eq!(shipped.sentence_distill, 0.5);
+    assert!(shipped.learned_projection && !shipped.head_projection && shipped.residual_weight_decay.is_none());
     let text = std::fs::read_to_string("training/default.toml").unwrap();
     let dir = std::env::temp_dir().join(format!("bargein-trainconfig-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -318,16 +319,9 @@ fn train_config_ranges_are_checked_and_the_error_names_the_file() {
         ("asr_noise = 0.15", "asr_noise = 0.15\nasr_noise_copies = 0", "asr_noise_copies"),
         ("sentence_teacher = \"data/cache/all-minilm-l6-v2\"\n", "", "sentence_teacher"),
         ("sentence_distill = 0.5", "sentence_distill = -1.0", "sentence_distill"),
-        (
-            "init_embeddings = \"data/cache/all-minilm-l6-v2/model.safetensors\"\n",
-            "learned_projection = true\n",
-            "init_embeddings",
-        ),
-        (
-            "lexical_head = true",
-            "lexical_head = true\nlearned_projection = true\nfreeze_token_embeddings = true",
-            "freeze",
-        ),
+        // the shipped recipe has learned_projection on, which needs the rows and trains the table
+        ("init_embeddings = \"data/cache/all-minilm-l6-v2/model.safetensors\"\n", "", "init_embeddings"),
+        ("lexical_head = true", "lexical_head = true\nfreeze_token_embeddings = true", "freeze"),
         ("lexical_head = true", "lexical_head = false\nhead_projection = true", "head_projection"),
         ("lexical_head = true", "lexical_head = true\nresidual_weight_decay = -1.0", "residual_weight_decay"),
     ] {
