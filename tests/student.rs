@@ -89,7 +89,7 @@ fn short_training_learns_and_reloads_identically() {
     assert!(best > 0.4, "dev accuracy {best} (chance 0.25)");
     check_plots(&dir.join("model"), &report);
     // the lexical head was trained (it starts at zero) and is saved under its checkpoint key
-    let saved = candle_core::safetensors::load(dir.join("model/model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let saved = checkpoint(&dir.join("model"));
     let head = saved["lexical_head.weight"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!(head.iter().any(|v| v.abs() > 1e-4), "lexical head never trained");
     // save -> load: the same probabilities as in memory (the reloaded model decides on the fast
@@ -245,6 +245,23 @@ fn shipped_default_scores_as_its_model_card_says() {
 }
 
 /// A small BERT folder in the Hugging Face layout (random weights, the MiniLM tokenizer).
+/// The tensors of `dir/model.safetensors`.
+fn checkpoint(dir: &Path) -> std::collections::HashMap<String, candle_core::Tensor> {
+    candle_core::safetensors::load(dir.join("model.safetensors"), &candle_core::Device::Cpu).unwrap()
+}
+
+/// A checkpoint's keys, sorted.
+fn sorted_keys(t: &std::collections::HashMap<String, candle_core::Tensor>) -> Vec<&String> {
+    let mut keys: Vec<&String> = t.keys().collect();
+    keys.sort();
+    keys
+}
+
+/// The largest absolute difference of two tensors of one shape.
+fn max_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+}
+
 fn tiny_bert(dir: &Path) {
     use bargein::train::reference::{BertConfig, MiniLm};
     std::fs::create_dir_all(dir).unwrap();
@@ -359,19 +376,11 @@ fn sentence_distill_trains_the_user_states_and_saves_no_projection() {
     let report = train(&with, &dir.join("sd"), |_| {}).unwrap();
     let best = report.epochs.iter().map(|e| e.dev_accuracy).fold(0.0, f64::max);
     assert!(best > 0.3, "dev accuracy {best} (chance 0.25)");
-    let load = |d: &str| {
-        candle_core::safetensors::load(dir.join(d).join("model.safetensors"), &candle_core::Device::Cpu).unwrap()
-    };
+    let load = |d: &str| checkpoint(&dir.join(d));
     let (a, b) = (load("plain"), load("sd"));
-    let mut keys: Vec<&String> = b.keys().collect();
-    keys.sort();
-    let mut plain_keys: Vec<&String> = a.keys().collect();
-    plain_keys.sort();
-    assert_eq!(keys, plain_keys, "the projection is training-only: the checkpoint keys are the model's");
-    let moved = keys.iter().any(|k| {
-        let d = (&a[*k] - &b[*k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        k.starts_with("layers.") && d > 1e-4
-    });
+    let keys = sorted_keys(&b);
+    assert_eq!(keys, sorted_keys(&a), "the projection is training-only: the checkpoint keys are the model's");
+    let moved = keys.iter().any(|k| k.starts_with("layers.") && max_diff(&a[*k], &b[*k]) > 1e-4);
     assert!(moved, "the auxiliary loss left the encoder as it was");
     assert!(StudentClassifier::load(dir.join("sd")).is_ok());
     std::fs::remove_dir_all(&dir).unwrap();
@@ -415,15 +424,13 @@ fn learned_projection_moves_the_rows_training_never_shows_and_saves_one_table() 
         .unwrap();
     bargein::train::init_from_pretrained(&varmap, &emb, &kept, 32, plain.seed).unwrap();
     let first = varmap.data().lock().unwrap()["embeddings.tokens.weight"].as_tensor().to_vec2::<f32>().unwrap();
-    let load = |d: &str| {
-        candle_core::safetensors::load(dir.join(d).join("model.safetensors"), &candle_core::Device::Cpu).unwrap()
-    };
+    let load = |d: &str| checkpoint(&dir.join(d));
     let (a, b) = (load("plain"), load("learned"));
-    let mut keys: Vec<&String> = b.keys().collect();
-    keys.sort();
-    let mut plain_keys: Vec<&String> = a.keys().collect();
-    plain_keys.sort();
-    assert_eq!(keys, plain_keys, "the projection is folded into the table: the checkpoint keys are the model's");
+    assert_eq!(
+        sorted_keys(&b),
+        sorted_keys(&a),
+        "the projection is folded into the table: the checkpoint keys are the model's"
+    );
     let (ta, tb) = (
         a["embeddings.tokens.weight"].to_vec2::<f32>().unwrap(),
         b["embeddings.tokens.weight"].to_vec2::<f32>().unwrap(),
@@ -450,7 +457,7 @@ fn learned_projection_moves_the_rows_training_never_shows_and_saves_one_table() 
     let decayed = bargein::train::TrainConfig { residual_weight_decay: Some(50.0), ..learned.clone() };
     train(&decayed, &dir.join("decayed"), |_| {}).unwrap();
     let c = load("decayed");
-    let change = |k: &str| (&b[k] - &c[k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    let change = |k: &str| max_diff(&b[k], &c[k]);
     assert!(change("embeddings.tokens.weight") > 1e-3 && change("lexical_head.weight") > 1e-4);
     std::fs::remove_dir_all(&dir).unwrap();
 }
