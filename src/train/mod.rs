@@ -622,7 +622,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
     let varmap = VarMap::new();
     let model = Student::load(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &mcfg)?;
     init_weights(&varmap, cfg.seed)?;
-    if let Some(path) = &cfg.init_embeddings {
+    // with learned_projection the table starts as a zero residual instead (below)
+    if let Some(path) = cfg.init_embeddings.as_ref().filter(|_| !cfg.learned_projection) {
         init_from_pretrained(&varmap, path, &kept_ids, cfg.hidden, cfg.seed)?;
     }
     let parameters: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();

@@ -80,24 +80,20 @@ impl Projections {
     /// The rows' contributions for `batch`.
     pub fn offsets(&self, batch: &Batch) -> Result<StepOffsets> {
         let (b, l) = batch.ids.dims2()?;
-        let gathered = if self.tokens.is_some() || self.head.is_some() {
-            Some(self.rows.index_select(&batch.ids.flatten_all()?, 0)?)
-        } else {
-            None
+        let g = self.rows.index_select(&batch.ids.flatten_all()?, 0)?; // [B L, width]
+        let tokens = match &self.tokens {
+            Some((p, _)) => Some(g.matmul(p.as_tensor())?.reshape((b, l, ()))?),
+            None => None,
         };
-        let tokens = match (&self.tokens, &gathered) {
-            (Some((p, _)), Some(g)) => Some(g.matmul(p.as_tensor())?.reshape((b, l, ()))?),
-            _ => None,
-        };
-        let head = match (&self.head, &gathered) {
-            (Some((q, _)), Some(g)) => {
+        let head = match &self.head {
+            Some((q, _)) => {
                 // each token's row for its own segment (type 0-2) of [B, L, 3, labels]
                 let all = g.matmul(q.as_tensor())?.reshape((b, l, 3, self.labels))?;
                 let segments = Tensor::arange(0u32, 3, g.device())?.reshape((1, 1, 3))?;
                 let pick = batch.type_ids.unsqueeze(2)?.broadcast_eq(&segments)?.to_dtype(DType::F32)?;
                 Some(all.broadcast_mul(&pick.unsqueeze(3)?)?.sum(2)?)
             }
-            _ => None,
+            None => None,
         };
         Ok(StepOffsets { tokens, head })
     }
