@@ -86,9 +86,9 @@ fn onnx_probabilities_match_the_rust_student() {
     let mut rust_probs = Vec::new();
     for (i, c) in test_cases.iter().step_by(12).take(150).enumerate() {
         let acoustic = (i % 2 == 1).then(|| &summaries[(i / 2) % summaries.len()]);
-        let mi = bargein::train::case_input_with(&student.encoder, c, acoustic, &student.config.inputs).unwrap();
+        let mi = bargein::train::student_case_input(&student, c, acoustic).unwrap();
         // what StudentClassifier::classify returns
-        let p = student.fast.probs(&mi, student.config.temperature);
+        let p = student.probs(&mi);
         rust_probs.push(p);
         cases.push(json!({
             "id": c.id,
@@ -96,6 +96,7 @@ fn onnx_probabilities_match_the_rust_student() {
             "type_ids": mi.type_ids,
             "timing": mi.timing,
             "acoustic": mi.acoustic.map(|a| a.iter().map(|t| t.to_vec()).collect::<Vec<_>>()),
+            "wide_rows": mi.wide,
             "probs": p,
         }));
     }
@@ -113,6 +114,8 @@ fn onnx_probabilities_match_the_rust_student() {
         "pad_id": student.encoder.pad,
         "acoustic_tokens": student.config.model.acoustic_tokens,
         "acoustic_dim": student.config.model.acoustic_dim,
+        // the padding row of the linear companion's table (null: the model has none)
+        "wide_pad": student.config.wide.as_ref().map(|w| w.features),
         "cases": cases,
     });
     let cases_path = dir.join("cases.json");
@@ -150,8 +153,8 @@ fn safetensors_export_reloads_to_the_same_probabilities() {
     let b = StudentClassifier::load(&out).unwrap();
     assert_eq!(a.config, b.config);
     for c in read_cases(root().join("data/test.jsonl")).unwrap().iter().take(20) {
-        let mi = bargein::train::case_input_with(&a.encoder, c, None, &a.config.inputs).unwrap();
-        assert_eq!(a.fast.probs(&mi, a.config.temperature), b.fast.probs(&mi, b.config.temperature));
+        let mi = bargein::train::student_case_input(&a, c, None).unwrap();
+        assert_eq!(a.probs(&mi), b.probs(&mi));
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }

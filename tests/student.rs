@@ -75,6 +75,10 @@ fn tiny_config(dir: &Path) -> TrainConfig {
         sentence_teacher: None,
         sentence_distill: 0.0,
         inputs: bargein::classify::student::InputConfig { overlap: true, ..Default::default() },
+        wide: false,
+        wide_iterations: 300,
+        wide_l2: 1e-4,
+        wide_min_count: 2,
     }
 }
 
@@ -217,9 +221,10 @@ fn fast_path_matches_the_candle_forward() {
     let mut n = 0;
     for (i, c) in cases.iter().step_by(15).take(120).enumerate() {
         let acoustic = (i % 2 == 1).then_some(&summary);
-        let mi = bargein::train::case_input_with(&student.encoder, c, acoustic, &student.config.inputs).unwrap();
+        let mi = bargein::train::student_case_input(&student, c, acoustic).unwrap();
+        // both with the linear companion's logits (the same sum on either path)
         let reference = student.probs_batch(&[&mi]).unwrap()[0];
-        let fast = student.fast.probs(&mi, student.config.temperature);
+        let fast = student.probs(&mi);
         for (r, f) in reference.iter().zip(&fast) {
             worst = worst.max((r - f).abs());
         }
@@ -327,6 +332,7 @@ fn train_config_ranges_are_checked_and_the_error_names_the_file() {
     assert_eq!(shipped.asr_noise_copies, 1);
     assert_eq!(shipped.sentence_distill, 0.5);
     assert!(shipped.learned_projection && !shipped.head_projection && shipped.residual_weight_decay.is_none());
+    assert!(shipped.wide && shipped.wide_iterations == 300 && shipped.wide_min_count == 2);
     let text = std::fs::read_to_string("training/default.toml").unwrap();
     let dir = std::env::temp_dir().join(format!("bargein-trainconfig-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -341,6 +347,7 @@ fn train_config_ranges_are_checked_and_the_error_names_the_file() {
         ("lexical_head = true", "lexical_head = true\nfreeze_token_embeddings = true", "freeze"),
         ("lexical_head = true", "lexical_head = false\nhead_projection = true", "head_projection"),
         ("lexical_head = true", "lexical_head = true\nresidual_weight_decay = -1.0", "residual_weight_decay"),
+        ("wide = true", "wide = true\nwide_l2 = -0.5", "wide_l2"),
     ] {
         assert_eq!(text.matches(from).count(), 1, "{from}");
         let path = dir.join("bad.toml");
@@ -459,5 +466,68 @@ fn learned_projection_moves_the_rows_training_never_shows_and_saves_one_table() 
     let c = load("decayed");
     let change = |k: &str| max_diff(&b[k], &c[k]);
     assert!(change("embeddings.tokens.weight") > 1e-3 && change("lexical_head.weight") > 1e-4);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn wide_companion_trains_joins_and_reloads_identically() {
+    let dir = std::env::temp_dir().join(format!("bargein-wide-{}", std::process::id()));
+    let mut report = tiny_model(&dir);
+    let model = dir.join("model");
+    let alone = StudentClassifier::load(&model).unwrap();
+    assert!(alone.wide.is_none() && !model.join("wide.json").exists());
+    let mut cfg = tiny_config(&dir);
+    cfg.wide = true;
+    bargein::train::wide::attach(&cfg, &model, &mut report).unwrap();
+    let w = report.wide.clone().expect("the report describes the linear model");
+    // it learned: the training loss fell from ln 4, and it reads dev far above chance on its own
+    assert!((w.train_loss_start - 4f64.ln()).abs() < 1e-9, "{}", w.train_loss_start);
+    assert!(w.train_loss_end < 0.8 * w.train_loss_start, "loss {} -> {}", w.train_loss_start, w.train_loss_end);
+    assert!(w.dev_macro_f1_wide > 0.4, "dev macro-F1 of the linear model {}", w.dev_macro_f1_wide);
+    // the noisy copy and the copies without the `?` joined the cases
+    let cases = read_cases(dir.join("train.jsonl")).unwrap();
+    let marked = cases.iter().filter(|c| c.user_text.contains('?')).count();
+    assert_eq!(w.examples, 2 * cases.len() + marked);
+    // the dev fit chose a weight, and the saved model gives the joined probabilities
+    let joined = StudentClassifier::load(&model).unwrap();
+    let wc = joined.config.wide.clone().expect("config.json names the linear model");
+    assert!(wc.weight > 0.0 && wc.features == w.features && w.features > 100, "{wc:?}");
+    assert_eq!(joined.config.temperature, report.temperature);
+    let dev_cases = read_cases(dir.join("dev.jsonl")).unwrap();
+    let no_wakewords = bargein::detect::DetectConfig {
+        robot_names: vec![],
+        stop_words: vec![],
+        asr_spellings: vec![],
+        ..Default::default()
+    };
+    let decider = Decider::with_config(Box::new(joined), no_wakewords, Default::default());
+    let mut moved = 0f32;
+    for (case, want) in dev_cases.iter().zip(&report.dev_sample_probs) {
+        let got = decider.decide_with_intent(&Query::from_case(case)).unwrap().probs.unwrap().0;
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{}: {got:?} vs {want:?}", case.id);
+        }
+        let mi = bargein::train::student_case_input(&alone, case, None).unwrap();
+        let before = alone.probs(&mi);
+        moved = moved.max(got.iter().zip(&before).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max));
+    }
+    assert!(moved > 0.01, "the linear model changed no probability ({moved})");
+    // deterministic: a second fit writes the same file
+    let first = std::fs::read(model.join("wide.json")).unwrap();
+    bargein::train::wide::attach(&cfg, &model, &mut report).unwrap();
+    assert_eq!(std::fs::read(model.join("wide.json")).unwrap(), first);
+    // a missing or inconsistent wide.json is refused, naming it
+    let err = |d: &Path| StudentClassifier::load(d).err().expect("load fails").to_string();
+    std::fs::rename(model.join("wide.json"), dir.join("wide.json")).unwrap();
+    let e = err(&model);
+    assert!(e.contains("wide.json") && e.contains("missing"), "{e}");
+    let text = String::from_utf8(first).unwrap();
+    std::fs::write(model.join("wide.json"), text.replacen("\"features\":[", "\"features\":[\"u:extra\",", 1)).unwrap();
+    let e = err(&model);
+    assert!(e.contains("wide.json") && e.contains("config.json says"), "{e}");
+    std::fs::write(model.join("wide.json"), &text).unwrap();
+    std::fs::write(model.join("wide.safetensors"), b"not safetensors").unwrap();
+    let e = err(&model);
+    assert!(e.contains("wide.safetensors"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -159,13 +159,14 @@ pub fn dispatch(cmd: Command) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Command::Train { config, out, plots_only: true } => {
+        Command::Train { config, out, plots_only: true, .. } => {
             let cfg = bargein::train::TrainConfig::load(&config).map_err(bad)?;
             let plots = bargein::train::replot(&cfg, &out).map_err(bad)?;
             report_plots(&plots);
             Ok(())
         }
-        Command::Train { config, out, plots_only: false } => train(&config, &out),
+        Command::Train { config, out, wide_only: true, .. } => train_wide_only(&config, &out),
+        Command::Train { config, out, .. } => train(&config, &out),
         Command::Label { data, out, concurrency, deadline_ms, cache, json } => {
             label(&data, &out, concurrency, deadline_ms, cache, json)
         }
@@ -592,11 +593,56 @@ pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Fail
             }
         }
     })
-    .map_err(|e| match e {
+    .map_err(train_failure)?;
+    bar.finish_and_clear();
+    finish_training(&cfg, out, report)
+}
+
+fn train_failure(e: bargein::train::TrainError) -> Failure {
+    match e {
         bargein::train::TrainError::Config { .. } | bargein::train::TrainError::Data(_) => bad(e),
         other => super::internal(other),
-    })?;
-    bar.finish_and_clear();
+    }
+}
+
+/// `bargein train --wide-only`: the linear companion of a trained student, then the report.
+fn train_wide_only(config: &std::path::Path, out: &std::path::Path) -> Result<(), Failure> {
+    let cfg = bargein::train::TrainConfig::load(config).map_err(bad)?;
+    let metrics_path = out.join("metrics.json");
+    let text = std::fs::read_to_string(&metrics_path).map_err(|e| bad(anyhow!("{}: {e}", metrics_path.display())))?;
+    let metrics: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| bad(anyhow!("{}: {e}", metrics_path.display())))?;
+    let report: bargein::train::TrainReport = serde_json::from_value(metrics["training"].clone())
+        .map_err(|e| bad(anyhow!("{}: field `training`: {e}", metrics_path.display())))?;
+    let mut cfg = cfg;
+    cfg.wide = true;
+    finish_training(&cfg, out, report)
+}
+
+/// After the transformer: the linear companion when the recipe has one, the plots, the
+/// evaluations on the report sets, the model card and metrics.json.
+fn finish_training(
+    cfg: &bargein::train::TrainConfig,
+    out: &std::path::Path,
+    mut report: bargein::train::TrainReport,
+) -> Result<(), Failure> {
+    if cfg.wide {
+        bargein::train::wide::attach(cfg, out, &mut report).map_err(train_failure)?;
+        let w = report.wide.as_ref().expect("attach reports");
+        println!(
+            "linear companion: {} features, dev macro-F1 alone {:.4}, transformer {:.4}, joined {:.4} (weight {:.2}, {:.1} s)",
+            w.features, w.dev_macro_f1_wide, w.dev_macro_f1_transformer, w.dev_macro_f1_combined, w.weight, w.seconds
+        );
+        bargein::train::plots::write_plots(
+            out,
+            &report.name,
+            &report.epochs,
+            report.best_epoch,
+            &report.dev_confusion_text,
+            report.dev_confusion_audio.as_ref(),
+        )
+        .map_err(super::internal)?;
+    }
     report_plots(&bargein::train::plots::Plots {
         files: [bargein::train::plots::LEARNING_CURVES, bargein::train::plots::CONFUSION]
             .iter()
@@ -609,7 +655,7 @@ pub fn train(config: &std::path::Path, out: &std::path::Path) -> Result<(), Fail
     let decider = Decider::new(Box::new(student));
     let audio = bargein::train::load_audio(&cfg.audio).map_err(super::internal)?;
     let evals = report_evals(&decider, &cfg.report, Some(&audio))?;
-    let card = bargein::train::model_card(&cfg, &report, &evals);
+    let card = bargein::train::model_card(cfg, &report, &evals);
     bargein::data::atomic_write(out.join("README.md"), card.as_bytes()).map_err(super::internal)?;
     let metrics = serde_json::json!({ "training": report, "eval": evals });
     bargein::data::atomic_write(

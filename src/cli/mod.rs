@@ -149,6 +149,11 @@ pub enum Command {
         /// metrics.json, dev confusion from the saved model).
         #[arg(long)]
         plots_only: bool,
+        /// Do not train the transformer: (re)train the linear companion of the student in --out
+        /// (the config's training and dev cases), fit its weight and the temperature on dev, and
+        /// rewrite the model card and metrics.json.
+        #[arg(long, conflicts_with = "plots_only")]
+        wide_only: bool,
     },
     /// Synthesise the user utterances of a case file as WAVs (espeak-ng), with robot crosstalk
     /// and noise, and record the true speech onsets.

@@ -78,6 +78,15 @@ pub fn onnx_config(config: &StudentConfig) -> serde_json::Value {
         },
         "tokenizer": "tokenizer.json (Hugging Face tokenizers format); turn its padding and truncation off, encode each normalised piece without special tokens",
     });
+    if let Some(w) = &config.wide {
+        v["onnx"]["inputs"]["wide_rows"] = serde_json::json!({
+            "dtype": "int64", "shape": ["batch", "wide_features"],
+            "fill": format!(
+                "the rows in wide.json `features` of the interruption's features ({}), padded with {} (a row of zeros); at least one column",
+                w.recipe, w.features
+            ),
+        });
+    }
     v
 }
 
@@ -99,7 +108,7 @@ pub fn export(model: &Path, format: Format, out: &Path) -> Result<Exported, Expo
                 write(&p, &bytes)?;
                 files.push(p);
             }
-            for name in ["metrics.json", "README.md"] {
+            for name in ["wide.json", "wide.safetensors", "metrics.json", "README.md"] {
                 if model.join(name).is_file() {
                     let p = out.join(name);
                     write(&p, &read(&model.join(name))?)?;
@@ -116,7 +125,8 @@ pub fn export(model: &Path, format: Format, out: &Path) -> Result<Exported, Expo
             let config_text = serde_json::to_string_pretty(&config).expect("JSON serialises");
             let meta = vec![("bargein_config".to_string(), config_text.clone())];
             let onnx_path = out.join("model.onnx");
-            let graph = onnx::student_to_onnx(&weights, &student.config.model, student.config.temperature, &meta)
+            let wide = student.wide.as_ref().zip(student.config.wide.as_ref().map(|w| w.weight));
+            let graph = onnx::student_to_onnx(&weights, &student.config.model, student.config.temperature, wide, &meta)
                 .map_err(|e| ExportError::Graph { path: weights_path.clone(), reason: e.to_string() })?;
             let bytes =
                 onnx::to_bytes(&graph).map_err(|reason| ExportError::Graph { path: onnx_path.clone(), reason })?;
@@ -128,6 +138,13 @@ pub fn export(model: &Path, format: Format, out: &Path) -> Result<Exported, Expo
             let p = out.join("tokenizer.json");
             write(&p, &tokenizer)?;
             files.push(p);
+            if student.wide.is_some() {
+                for name in ["wide.json", "wide.safetensors"] {
+                    let p = out.join(name);
+                    write(&p, &read(&model.join(name))?)?;
+                    files.push(p);
+                }
+            }
         }
     }
     Ok(Exported { files })

@@ -11,6 +11,7 @@
 //! Outputs: `logits` float `[B, labels]` (before temperature) and `probs` float `[B, labels]`
 //! (softmax of logits / temperature).
 
+use crate::classify::student::wide::WideModel;
 use crate::classify::student::ModelConfig;
 use candle_core::Tensor;
 use onnx_protobuf::{
@@ -176,6 +177,7 @@ pub fn student_to_onnx(
     weights: &HashMap<String, Tensor>,
     cfg: &ModelConfig,
     temperature: f64,
+    wide: Option<(&WideModel, f64)>,
     metadata: &[(String, String)],
 ) -> candle_core::Result<ModelProto> {
     let mut b =
@@ -290,6 +292,19 @@ pub fn student_to_onnx(
         let bag = b.node("ReduceSum", &[&bag, &axis1], vec![attr_int("keepdims", 0)]); // [B, labels]
         logits = b.node("Add", &[&logits, &bag], vec![]);
     }
+    if let Some((w, weight)) = wide {
+        // the linear companion: its rows (weight times, and a last row of zeros for padding)
+        // gathered for the example's features and summed, plus weight times its bias
+        let weight = weight as f32;
+        let mut table: Vec<f32> = w.file.weights.iter().flat_map(|r| r.map(|v| v * weight)).collect();
+        table.extend([0.0; 4]);
+        let table = b.init_f32("wide.weight", &table, &[w.file.features.len() + 1, cfg.labels]);
+        let bias = b.init_f32("wide.bias", &w.file.bias.map(|v| v * weight), &[cfg.labels]);
+        let rows = b.node("Gather", &[&table, "wide_rows"], vec![attr_int("axis", 0)]); // [B, F, labels]
+        let sum = b.node("ReduceSum", &[&rows, &axis1], vec![attr_int("keepdims", 0)]); // [B, labels]
+        let sum = b.node("Add", &[&sum, &bias], vec![]);
+        logits = b.node("Add", &[&logits, &sum], vec![]);
+    }
     b.node_named("Identity", &[&logits], vec![], "logits");
     let t = b.scalar_f32("temperature", temperature as f32);
     let scaled = b.node("Div", &[&logits, &t], vec![]);
@@ -304,6 +319,9 @@ pub fn student_to_onnx(
         value_info("acoustic", DataType::FLOAT, &[bd, Ok(a as i64), Ok(cfg.acoustic_dim as i64)]),
         value_info("acoustic_mask", DataType::FLOAT, &[bd]),
     ];
+    if wide.is_some() {
+        b.graph.input.push(value_info("wide_rows", DataType::INT64, &[bd, Err("wide_features")]));
+    }
     b.graph.output = vec![
         value_info("logits", DataType::FLOAT, &[bd, Ok(cfg.labels as i64)]),
         value_info("probs", DataType::FLOAT, &[bd, Ok(cfg.labels as i64)]),

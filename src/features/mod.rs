@@ -8,3 +8,4 @@ pub mod overlap;
 pub mod summary;
 pub mod text;
 pub mod timing;
+pub mod wide;

@@ -12,6 +12,7 @@ pub mod projection;
 pub mod reference;
 pub mod sentence;
 pub mod vocab;
+pub mod wide;
 
 use crate::classify::student::{
     make_batch, model_input_with, InputConfig, ModelConfig, ModelInput, Student, StudentConfig, FORMAT_VERSION,
@@ -152,6 +153,30 @@ pub struct TrainConfig {
     /// `timing`; all on by default), for ablations; written into `config.json`.
     #[serde(default)]
     pub inputs: InputConfig,
+    /// Train the linear companion ([`wide`]) after the transformer and join it (`wide.json`).
+    #[serde(default)]
+    pub wide: bool,
+    /// Its full-batch gradient-descent iterations.
+    #[serde(default = "wide_iterations")]
+    pub wide_iterations: usize,
+    /// Its L2 penalty (on the mean loss).
+    #[serde(default = "wide_l2")]
+    pub wide_l2: f64,
+    /// Its features seen in fewer training examples than this are left out.
+    #[serde(default = "two")]
+    pub wide_min_count: usize,
+}
+
+fn wide_iterations() -> usize {
+    300
+}
+
+fn wide_l2() -> f64 {
+    1e-4
+}
+
+fn two() -> usize {
+    2
 }
 
 fn one() -> usize {
@@ -209,6 +234,9 @@ impl TrainConfig {
                     .into());
             }
         }
+        if self.wide_l2 < 0.0 || !self.wide_l2.is_finite() {
+            return Err(format!("wide_l2 = {}: the penalty must be 0 or more", self.wide_l2));
+        }
         if self.sentence_distill > 0.0 && self.sentence_teacher.is_none() {
             return Err("sentence_distill without sentence_teacher: name the sentence encoder's folder".into());
         }
@@ -262,6 +290,11 @@ pub struct TrainReport {
     /// The same with the acoustic tokens, where dev has rendered audio.
     #[serde(default)]
     pub dev_confusion_audio: Option<plots::Confusion>,
+    /// The linear companion, when the recipe has one ([`wide::attach`]); the temperature, the
+    /// calibration, the sample probabilities and the confusions above are then the joined
+    /// model's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wide: Option<wide::WideReport>,
 }
 
 /// Acoustic summaries by case id, from render manifests.
@@ -336,6 +369,21 @@ pub fn case_input_with(
     let mut q = crate::pipeline::Query::from_case(case);
     q.acoustic = acoustic.cloned();
     model_input_with(enc, &q.input(&words, case.said(), case.remaining()), parts)
+        .map_err(|e| TrainError::Other(format!("{}: {e}", case.id)))
+}
+
+/// The inputs a trained model builds for `case` (with its linear companion's rows, when it has
+/// one): what [`crate::classify::StudentClassifier`]'s `classify` feeds it.
+pub fn student_case_input(
+    student: &crate::classify::StudentClassifier,
+    case: &Case,
+    acoustic: Option<&AcousticSummary>,
+) -> Result<ModelInput, TrainError> {
+    let words = robot_words(&case.robot_text);
+    let mut q = crate::pipeline::Query::from_case(case);
+    q.acoustic = acoustic.cloned();
+    student
+        .input(&q.input(&words, case.said(), case.remaining()))
         .map_err(|e| TrainError::Other(format!("{}: {e}", case.id)))
 }
 
@@ -884,6 +932,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         train_examples: train_cases.len(),
         train_with_audio: with_audio,
         seconds: started.elapsed().as_secs_f64(),
+        wide: None,
     };
     // the model directory
     std::fs::create_dir_all(out).map_err(|e| TrainError::Other(format!("{}: {e}", out.display())))?;
@@ -897,6 +946,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
         labels: Intent::ALL.iter().map(|i| i.as_str().to_string()).collect(),
         features: crate::classify::student::FeatureRecipe::for_model(&cfg.lexical, &cfg.inputs),
         inputs: cfg.inputs,
+        wide: None,
     };
     let tmp = out.join(".model.safetensors.tmp");
     varmap.save(&tmp)?;
@@ -1021,6 +1071,23 @@ pub fn model_card(
             )
         }
     ));
+    if let Some(w) = &report.wide {
+        s.push_str(&format!(
+            "Beside the transformer, a linear companion (`wide.json`: the feature names, `wide.safetensors`: one row of \
+             four logits per feature and a bias): a logistic regression over {} named sparse features of the \
+             interruption (the user's words and word pairs, first and last word and length, the robot's last {} said \
+             and next {} unsaid words, whether it had just asked a question, how many user words it said or was about \
+             to say, the planned speech left; `src/features/wide.rs`, recipe `{}`), trained apart from the \
+             transformer. The logits are the transformer's plus {:.2} times the linear model's (the weight and the \
+             temperature fitted together on dev, by the NLL); the two make different mistakes, so the sum corrects \
+             part of each one's.\n\n",
+            w.features,
+            crate::features::wide::SAID,
+            crate::features::wide::UNSAID,
+            w.recipe,
+            w.weight
+        ));
+    }
     s.push_str("## Data and teachers\n\n");
     s.push_str(&format!(
         "`{}` ({} cases, {} with rendered audio) and `{}` for model selection: the project's corpus (see \
@@ -1095,6 +1162,31 @@ pub fn model_card(
     s.push_str("| epoch | train loss | dev macro-F1 | dev accuracy |\n|---|---|---|---|\n");
     for e in &report.epochs {
         s.push_str(&format!("| {} | {:.4} | {:.4} | {:.4} |\n", e.epoch, e.train_loss, e.dev_macro_f1, e.dev_accuracy));
+    }
+    if let Some(w) = &report.wide {
+        s.push_str(&format!(
+            "\nThe linear companion: {} features seen in at least {} of its {} training examples (the cases, a seeded \
+             copy with synthetic ASR noise at {:.0}% WER, and the cases with a `?` without it), {} iterations of \
+             full-batch gradient descent (L2 {}), train cross-entropy {:.4} -> {:.4}, {:.0} s. Dev macro-F1 (text \
+             only): the linear model alone {:.4}, the transformer alone {:.4}, the two joined {:.4}; dev NLL {:.4} \
+             -> {:.4} (the transformer at its temperature {:.2}, the sum at {:.2}).\n",
+            w.features,
+            cfg.wide_min_count,
+            w.examples,
+            cfg.asr_noise * 100.0,
+            w.iterations,
+            cfg.wide_l2,
+            w.train_loss_start,
+            w.train_loss_end,
+            w.seconds,
+            w.dev_macro_f1_wide,
+            w.dev_macro_f1_transformer,
+            w.dev_macro_f1_combined,
+            w.dev_nll_transformer,
+            w.dev_nll_combined,
+            w.transformer_temperature,
+            w.temperature
+        ));
     }
     s.push_str(&format!(
         "\nCalibration on dev (text-only and text+audio inputs together): NLL {:.4} -> {:.4}, ECE {:.4} -> {:.4} \
@@ -1182,14 +1274,7 @@ pub fn replot(cfg: &TrainConfig, dir: &Path) -> Result<plots::Plots, TrainError>
     let probs_of = |with_audio: bool| -> Result<Vec<[f32; 4]>, TrainError> {
         let inputs: Vec<ModelInput> = dev_cases
             .iter()
-            .map(|c| {
-                case_input_with(
-                    &student.encoder,
-                    c,
-                    if with_audio { audio.get(&c.id) } else { None },
-                    &student.config.inputs,
-                )
-            })
+            .map(|c| student_case_input(&student, c, if with_audio { audio.get(&c.id) } else { None }))
             .collect::<Result<_, _>>()?;
         let refs: Vec<&ModelInput> = inputs.iter().collect();
         let mut out = Vec::with_capacity(refs.len());

@@ -41,7 +41,7 @@ pub fn sentence_targets(dir: &Path, texts: &[&str]) -> Result<SentenceTargets, T
             ids.push(last);
         }
         let type_ids = vec![0; ids.len()];
-        encoded.push((k, ModelInput { ids, type_ids, timing: Vec::new(), acoustic: None }));
+        encoded.push((k, ModelInput { ids, type_ids, timing: Vec::new(), acoustic: None, wide: Vec::new() }));
     }
     // batches of similar lengths pad least
     encoded.sort_by_key(|(_, e)| e.ids.len());

@@ -2,8 +2,8 @@
 """ONNX parity check for `bargein export --format onnx`.
 
 Runs model.onnx in onnxruntime on the inputs that the Rust side wrote (cases.json: token ids,
-type ids, timing features, acoustic tokens or null, and the Rust StudentClassifier's
-probabilities), once per case (batch 1) and once as one padded batch, and writes a JSON report:
+type ids, timing features, acoustic tokens or null, the linear companion's rows when the model
+has one (`wide_pad` is then its padding row), and the Rust StudentClassifier's probabilities), once per case (batch 1) and once as one padded batch, and writes a JSON report:
 n, n_audio, max_abs_diff, batched_max_abs_diff, argmax_agree, onnxruntime version, and, when the
 `onnx` package is installed, the result of its model checker (full check, with shape inference).
 
@@ -17,7 +17,7 @@ import numpy as np
 import onnxruntime as ort
 
 
-def feeds(cases, pad_id, acoustic_tokens, acoustic_dim):
+def feeds(cases, pad_id, acoustic_tokens, acoustic_dim, wide_pad):
     b = len(cases)
     length = max(len(c["input_ids"]) for c in cases)
     ids = np.full((b, length), pad_id, dtype=np.int64)
@@ -34,7 +34,7 @@ def feeds(cases, pad_id, acoustic_tokens, acoustic_dim):
         if c["acoustic"] is not None:
             acoustic[i] = np.array(c["acoustic"], dtype=np.float32)
             a_mask[i] = 1.0
-    return {
+    out = {
         "input_ids": ids,
         "type_ids": types,
         "lex_mask": mask,
@@ -42,6 +42,13 @@ def feeds(cases, pad_id, acoustic_tokens, acoustic_dim):
         "acoustic": acoustic,
         "acoustic_mask": a_mask,
     }
+    if wide_pad is not None:
+        width = max(1, max(len(c["wide_rows"]) for c in cases))
+        rows = np.full((b, width), wide_pad, dtype=np.int64)
+        for i, c in enumerate(cases):
+            rows[i, : len(c["wide_rows"])] = c["wide_rows"]
+        out["wide_rows"] = rows
+    return out
 
 
 def main(argv):
@@ -60,7 +67,7 @@ def main(argv):
     if names != ["logits", "probs"]:
         print(f"{model_path}: outputs are {names}, expected logits, probs", file=sys.stderr)
         return 2
-    args = (data["pad_id"], data["acoustic_tokens"], data["acoustic_dim"])
+    args = (data["pad_id"], data["acoustic_tokens"], data["acoustic_dim"], data.get("wide_pad"))
     rust = np.array([c["probs"] for c in cases], dtype=np.float64)
     single = np.concatenate([sess.run(["probs"], feeds([c], *args))[0] for c in cases]).astype(np.float64)
     batched = sess.run(["probs"], feeds(cases, *args))[0].astype(np.float64)

@@ -16,6 +16,9 @@ pub struct ModelInput {
     /// [`InputConfig::overlap`] the [`N_OVERLAP`] overlap features.
     pub timing: Vec<f32>,
     pub acoustic: Option<[[f32; TOKEN_DIM]; N_TOKENS]>,
+    /// Rows of the model's linear companion ([`super::wide`]) for this interruption's features;
+    /// empty for a model without one (filled by [`super::StudentClassifier::input`]).
+    pub wide: Vec<u32>,
 }
 
 /// Which parts of an interruption the model sees (ablations switch them off; kept in
@@ -97,5 +100,6 @@ pub fn model_input_with(
         type_ids: e.type_ids,
         timing,
         acoustic: input.acoustic.map(|a: &AcousticSummary| a.tokens),
+        wide: Vec::new(),
     })
 }

@@ -1,11 +1,14 @@
 //! The distilled student classifier: a small transformer over words, timing and acoustic tokens
 //! (see [`model`]), loaded from a model directory (`config.json`, `model.safetensors`,
-//! `tokenizer.json`) and calibrated by a temperature fitted on dev.
+//! `tokenizer.json`, and `wide.json` / `wide.safetensors` when it has a linear companion, see
+//! [`wide`]) and calibrated
+//! by a temperature fitted on dev.
 
 pub mod fast;
 pub mod hub;
 pub mod inputs;
 pub mod model;
+pub mod wide;
 
 pub use inputs::{model_input, model_input_with, InputConfig, ModelInput};
 pub use model::{make_batch, Batch, ModelConfig, Student};
@@ -101,6 +104,10 @@ pub struct StudentConfig {
     /// The parts of the interruption the model sees (all, unless an ablation switched some off).
     #[serde(default)]
     pub inputs: InputConfig,
+    /// The linear companion (`wide.json`, `wide.safetensors`) and its weight; absent in models
+    /// without one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wide: Option<wide::WideConfig>,
 }
 
 /// A model directory that cannot be used.
@@ -123,6 +130,8 @@ pub struct StudentClassifier {
     /// The same weights in the fast single-example path, used by `classify`.
     pub fast: fast::FastStudent,
     pub encoder: LexicalEncoder,
+    /// The linear companion, when `config.json` has one.
+    pub wide: Option<wide::WideModel>,
     pub device: Device,
     pub dir: PathBuf,
 }
@@ -138,7 +147,16 @@ fn need(path: PathBuf) -> Result<PathBuf, ModelError> {
 impl StudentClassifier {
     /// Loads a model directory.
     pub fn load(dir: impl AsRef<Path>) -> Result<StudentClassifier, ModelError> {
-        let dir = dir.as_ref();
+        Self::load_with(dir.as_ref(), true)
+    }
+
+    /// Loads the transformer of a model directory alone, without its linear companion (for
+    /// training a new one).
+    pub fn load_transformer(dir: impl AsRef<Path>) -> Result<StudentClassifier, ModelError> {
+        Self::load_with(dir.as_ref(), false)
+    }
+
+    fn load_with(dir: &Path, with_wide: bool) -> Result<StudentClassifier, ModelError> {
         let cfg_path = need(dir.join("config.json"))?;
         let text = std::fs::read_to_string(&cfg_path)
             .map_err(|e| ModelError::Invalid { path: cfg_path.clone(), reason: e.to_string() })?;
@@ -149,8 +167,11 @@ impl StudentClassifier {
                 return Err(ModelError::TooNew { path: cfg_path, found: v as u32 });
             }
         }
-        let config: StudentConfig = serde_json::from_value(raw)
+        let mut config: StudentConfig = serde_json::from_value(raw)
             .map_err(|e| ModelError::Invalid { path: cfg_path.clone(), reason: e.to_string() })?;
+        if !with_wide {
+            config.wide = None;
+        }
         if config.labels != Intent::ALL.iter().map(|i| i.as_str().to_string()).collect::<Vec<_>>() {
             return Err(ModelError::Invalid {
                 path: cfg_path,
@@ -192,15 +213,64 @@ impl StudentClassifier {
         let model = Student::load(vb, &config.model)
             .map_err(|e| ModelError::Invalid { path: weights.clone(), reason: e.to_string() })?;
         let fast = fast.map_err(|e| ModelError::Invalid { path: weights, reason: e.to_string() })?;
-        Ok(StudentClassifier { config, model, fast, encoder, device, dir: dir.to_path_buf() })
+        let wide = match &config.wide {
+            Some(w) => Some(wide::WideModel::load(dir, w)?),
+            None => None,
+        };
+        Ok(StudentClassifier { config, model, fast, encoder, wide, device, dir: dir.to_path_buf() })
     }
 
-    /// Calibrated probabilities for a batch of inputs.
-    pub fn probs_batch(&self, inputs: &[&ModelInput]) -> candle_core::Result<Vec<[f32; 4]>> {
-        let batch = make_batch(inputs, &self.config.model, self.encoder.pad, &self.device)?;
-        let p = self.model.probs(&batch, self.config.temperature)?.to_vec2::<f32>()?;
-        Ok(p.into_iter().map(|r| [r[0], r[1], r[2], r[3]]).collect())
+    /// The model's inputs for one interruption (with the linear companion's rows when it has one).
+    pub fn input(&self, input: &Input<'_>) -> Result<ModelInput, crate::features::lexical::LexicalError> {
+        let mut mi = model_input_with(&self.encoder, input, &self.config.inputs)?;
+        if let Some(w) = &self.wide {
+            let f = crate::features::wide::wide_features(input.user_text, input.said, input.unsaid, input.remaining_s);
+            mi.wide = w.rows(&f);
+        }
+        Ok(mi)
     }
+
+    /// Adds the linear companion's weighted logits to the transformer's.
+    fn with_wide(&self, mut logits: [f32; 4], input: &ModelInput) -> [f32; 4] {
+        if let (Some(w), Some(c)) = (&self.wide, &self.config.wide) {
+            let l = w.logits(&input.wide);
+            for k in 0..4 {
+                logits[k] += c.weight as f32 * l[k];
+            }
+        }
+        logits
+    }
+
+    /// Logits (before temperature) of one example, by the fast path.
+    pub fn logits(&self, input: &ModelInput) -> [f32; 4] {
+        self.with_wide(self.fast.logits(input), input)
+    }
+
+    /// Calibrated probabilities of one example, by the fast path.
+    pub fn probs(&self, input: &ModelInput) -> [f32; 4] {
+        softmax_t(self.logits(input), self.config.temperature)
+    }
+
+    /// Logits (before temperature) for a batch of inputs, by the candle model.
+    pub fn logits_batch(&self, inputs: &[&ModelInput]) -> candle_core::Result<Vec<[f32; 4]>> {
+        let batch = make_batch(inputs, &self.config.model, self.encoder.pad, &self.device)?;
+        let l = self.model.forward(&batch)?.to_vec2::<f32>()?;
+        Ok(l.into_iter().zip(inputs).map(|(r, mi)| self.with_wide([r[0], r[1], r[2], r[3]], mi)).collect())
+    }
+
+    /// Calibrated probabilities for a batch of inputs, by the candle model.
+    pub fn probs_batch(&self, inputs: &[&ModelInput]) -> candle_core::Result<Vec<[f32; 4]>> {
+        Ok(self.logits_batch(inputs)?.into_iter().map(|l| softmax_t(l, self.config.temperature)).collect())
+    }
+}
+
+/// softmax(logits / temperature).
+pub fn softmax_t(logits: [f32; 4], temperature: f64) -> [f32; 4] {
+    let t = temperature as f32;
+    let m = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e = logits.map(|v| ((v - m) / t).exp());
+    let sum: f32 = e.iter().sum();
+    e.map(|v| v / sum)
 }
 
 impl Classifier for StudentClassifier {
@@ -210,8 +280,8 @@ impl Classifier for StudentClassifier {
 
     fn classify(&self, input: &Input<'_>) -> Result<Probs, ClassifyError> {
         let fail = |reason: String| ClassifyError::Failed { name: "student".into(), reason };
-        let mi = model_input_with(&self.encoder, input, &self.config.inputs).map_err(|e| fail(e.to_string()))?;
-        Ok(Probs(self.fast.probs(&mi, self.config.temperature)))
+        let mi = self.input(input).map_err(|e| fail(e.to_string()))?;
+        Ok(Probs(self.probs(&mi)))
     }
 }
 
