@@ -21,7 +21,8 @@ fn lay_out_cache(cache: &Path) {
     std::fs::create_dir_all(repo.join("refs")).unwrap();
     std::fs::write(repo.join("refs/main"), COMMIT).unwrap();
     std::fs::write(repo.join("refs/v1"), COMMIT).unwrap();
-    for f in ["config.json", "tokenizer.json", "model.safetensors"] {
+    // the linear companion's files too: the shipped default has one, so its config names them
+    for f in ["config.json", "tokenizer.json", "model.safetensors", "wide.json", "wide.safetensors"] {
         std::fs::copy(root().join("models/default").join(f), snap.join(f)).unwrap();
     }
 }
@@ -189,11 +190,14 @@ fn hub_ids_download_into_the_standard_cache_then_work_offline() {
     };
     assert_eq!(probs(&online("bargein/served")), reference);
     let fetched = requests.load(std::sync::atomic::Ordering::SeqCst);
-    assert!(fetched >= 6, "three files, each a metadata and a body request: {fetched}");
+    assert!(
+        fetched >= 10,
+        "five files (the linear companion's two as well), each a metadata and a body request: {fetched}"
+    );
     // laid out as hf-hub (and the Python huggingface_hub) lay it out
     let repo = cache.join("models--bargein--served");
     assert_eq!(std::fs::read_to_string(repo.join("refs/main")).unwrap().trim(), COMMIT);
-    for f in ["config.json", "tokenizer.json", "model.safetensors"] {
+    for f in ["config.json", "tokenizer.json", "model.safetensors", "wide.json", "wide.safetensors"] {
         let p = repo.join("snapshots").join(COMMIT).join(f);
         assert_eq!(std::fs::read(&p).unwrap(), std::fs::read(root().join("models/default").join(f)).unwrap(), "{f}");
     }

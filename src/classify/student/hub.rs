@@ -1,6 +1,6 @@
 //! Loading a student by local directory or by Hugging Face hub id (`org/name`,
 //! `org/name@revision`): a local directory wins when it exists; otherwise the three model files
-//! come from the hf-hub cache (`HF_HOME` / `HF_HUB_CACHE`, default `~/.cache/huggingface/hub`)
+//! (and the linear companion's two when `config.json` names one) come from the hf-hub cache (`HF_HOME` / `HF_HUB_CACHE`, default `~/.cache/huggingface/hub`)
 //! and, unless `HF_HUB_OFFLINE=1`, from the hub into that cache (see
 //! [`crate::features::lexical::resolve_file`]).
 
@@ -10,6 +10,8 @@ use std::path::{Path, PathBuf};
 
 /// The files of a model directory, in the order they are fetched.
 pub const MODEL_FILES: [&str; 3] = ["config.json", "tokenizer.json", "model.safetensors"];
+/// The files of the linear companion, fetched when `config.json` has a `wide` entry.
+pub const WIDE_FILES: [&str; 2] = [super::wide::NAMES, super::wide::WEIGHTS];
 
 fn hub_error(model: &str, e: LexicalError) -> ModelError {
     match e {
@@ -26,8 +28,15 @@ pub fn resolve_model_dir(spec: &str) -> Result<PathBuf, ModelError> {
         return Ok(local.to_path_buf());
     }
     let mut dir: Option<PathBuf> = None;
-    for file in MODEL_FILES {
+    let mut files: Vec<&str> = MODEL_FILES.to_vec();
+    let mut i = 0;
+    while i < files.len() {
+        let file = files[i];
+        i += 1;
         let p = resolve_file(spec, file).map_err(|e| hub_error(spec, e))?;
+        if file == "config.json" && has_wide(&p) {
+            files.extend(WIDE_FILES);
+        }
         let parent = p.parent().map(Path::to_path_buf).unwrap_or_default();
         match &dir {
             None => dir = Some(parent),
@@ -41,6 +50,15 @@ pub fn resolve_model_dir(spec: &str) -> Result<PathBuf, ModelError> {
         }
     }
     Ok(dir.expect("three files resolved"))
+}
+
+/// Whether the `config.json` at `path` names a linear companion (an unreadable one is left to
+/// the loader to report).
+fn has_wide(path: &Path) -> bool {
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .is_some_and(|v| v.get("wide").is_some_and(|w| !w.is_null()))
 }
 
 impl StudentClassifier {
