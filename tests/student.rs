@@ -332,7 +332,7 @@ fn train_config_ranges_are_checked_and_the_error_names_the_file() {
     assert_eq!(shipped.asr_noise_copies, 1);
     assert_eq!(shipped.sentence_distill, 0.5);
     assert!(shipped.learned_projection && !shipped.head_projection && shipped.residual_weight_decay.is_none());
-    assert!(shipped.wide && shipped.wide_iterations == 300 && shipped.wide_min_count == 2);
+    assert!(shipped.wide && shipped.wide_iterations == 3000 && shipped.wide_min_count == 2);
     let text = std::fs::read_to_string("training/default.toml").unwrap();
     let dir = std::env::temp_dir().join(format!("bargein-trainconfig-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
