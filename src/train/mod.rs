@@ -153,7 +153,8 @@ pub struct TrainConfig {
     /// `timing`; all on by default), for ablations; written into `config.json`.
     #[serde(default)]
     pub inputs: InputConfig,
-    /// Train the linear companion ([`wide`]) after the transformer and join it (`wide.json`).
+    /// Train the linear companion ([`wide`]) after the transformer and join it (`wide.json`,
+    /// `wide.safetensors`).
     #[serde(default)]
     pub wide: bool,
     /// Its full-batch gradient-descent iterations.
@@ -299,6 +300,14 @@ pub struct TrainReport {
 
 /// Acoustic summaries by case id, from render manifests.
 pub fn load_audio(manifests: &[PathBuf]) -> Result<HashMap<String, AcousticSummary>, TrainError> {
+    load_audio_of(manifests, |_| true)
+}
+
+/// [`load_audio`] for the cases whose id `keep` accepts.
+pub fn load_audio_of(
+    manifests: &[PathBuf],
+    keep: impl Fn(&str) -> bool,
+) -> Result<HashMap<String, AcousticSummary>, TrainError> {
     let mut jobs: Vec<(String, PathBuf)> = Vec::new();
     for m in manifests {
         if !m.is_file() {
@@ -306,7 +315,7 @@ pub fn load_audio(manifests: &[PathBuf]) -> Result<HashMap<String, AcousticSumma
         }
         let dir = m.parent().unwrap_or(Path::new("."));
         for c in read_cases(m)? {
-            if let Some(a) = &c.audio {
+            if let Some(a) = c.audio.as_ref().filter(|_| keep(&c.id)) {
                 jobs.push((c.id.clone(), dir.join(a)));
             }
         }
@@ -1165,15 +1174,23 @@ pub fn model_card(
     }
     if let Some(w) = &report.wide {
         s.push_str(&format!(
-            "\nThe linear companion: {} features seen in at least {} of its {} training examples (the cases, a seeded \
-             copy with synthetic ASR noise at {:.0}% WER, and the cases with a `?` without it), {} iterations of \
-             full-batch gradient descent (L2 {}), train cross-entropy {:.4} -> {:.4}, {:.0} s. Dev macro-F1 (text \
-             only): the linear model alone {:.4}, the transformer alone {:.4}, the two joined {:.4}; dev NLL {:.4} \
-             -> {:.4} (the transformer at its temperature {:.2}, the sum at {:.2}).\n",
+            "\nThe linear companion: {} features seen in at least {} of its {} training examples (the cases{}{}), {} \
+             iterations of full-batch gradient descent (L2 {}), train cross-entropy {:.4} -> {:.4}, {:.0} s. Dev \
+             macro-F1 (text only): the linear model alone {:.4}, the transformer alone {:.4}, the two joined {:.4}; \
+             dev NLL {:.4} -> {:.4} (the transformer at its temperature {:.2}, the sum at {:.2}).\n",
             w.features,
             cfg.wide_min_count,
             w.examples,
-            cfg.asr_noise * 100.0,
+            if cfg.asr_noise > 0.0 {
+                format!(", a seeded copy with synthetic ASR noise at {:.0}% WER", cfg.asr_noise * 100.0)
+            } else {
+                String::new()
+            },
+            if cfg.question_dropout > 0.0 && cfg.lexical.question_mark {
+                ", and the cases with a `?` without it"
+            } else {
+                ""
+            },
             w.iterations,
             cfg.wide_l2,
             w.train_loss_start,

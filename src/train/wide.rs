@@ -11,7 +11,7 @@
 //! fitted together on dev, by the negative log-likelihood of the text-only and text+audio dev
 //! inputs (the transformer's own temperature was fitted the same way).
 
-use super::{case_input_with, confusion_of, ece, load_audio, nll, TrainConfig, TrainError, TrainReport};
+use super::{case_input_with, confusion_of, ece, load_audio_of, nll, TrainConfig, TrainError, TrainReport};
 use crate::classify::student::wide::{WideConfig, WideFile, WideModel, FORMAT};
 use crate::classify::{Intent, StudentClassifier};
 use crate::data::{read_cases, Case};
@@ -189,8 +189,8 @@ fn best_temperature(logits: &[[f32; 4]], labels: &[Intent]) -> (f64, f64) {
 
 /// Trains the linear model for the student in `dir` (its training and dev cases and audio as
 /// `cfg` names them), fits its weight and the temperature on dev, and rewrites `wide.json`,
-/// `wide.safetensors` and
-/// `config.json` there; a linear model the directory had already is replaced. `report` (the
+/// `wide.safetensors` and `config.json` there; a linear model the directory had already is
+/// replaced. `report` (the
 /// transformer's training report) then describes the joined model: its temperature,
 /// calibration, dev sample probabilities and confusions, and `wide`.
 pub fn attach(cfg: &TrainConfig, dir: &Path, report: &mut TrainReport) -> Result<(), TrainError> {
@@ -204,7 +204,8 @@ pub fn attach(cfg: &TrainConfig, dir: &Path, report: &mut TrainReport) -> Result
         .collect::<Result<_, _>>()?;
     let (model, start, end, n_examples) = fit(cfg, &train_cases)?;
     // the transformer's logits on dev, text only and with audio (text only where a case has none)
-    let audio = load_audio(&cfg.audio)?;
+    let dev_ids: std::collections::HashSet<&str> = dev_cases.iter().map(|c| c.id.as_str()).collect();
+    let audio = load_audio_of(&cfg.audio, |id| dev_ids.contains(id))?;
     let mut text = Vec::with_capacity(dev_cases.len());
     let mut with_audio = Vec::with_capacity(dev_cases.len());
     for c in &dev_cases {
@@ -215,10 +216,10 @@ pub fn attach(cfg: &TrainConfig, dir: &Path, report: &mut TrainReport) -> Result
         });
         text.push(t);
     }
-    let transformer = |inputs: &[crate::classify::student::ModelInput]| -> Result<Vec<[f32; 4]>, TrainError> {
-        Ok(inputs.iter().map(|mi| student.fast.logits(mi)).collect())
+    let transformer = |inputs: &[crate::classify::student::ModelInput]| -> Vec<[f32; 4]> {
+        inputs.iter().map(|mi| student.fast.logits(mi)).collect()
     };
-    let (s_text, s_audio) = (transformer(&text)?, transformer(&with_audio)?);
+    let (s_text, s_audio) = (transformer(&text), transformer(&with_audio));
     let wide: Vec<[f32; 4]> = dev_cases.iter().map(|c| model.logits(&model.rows(&case_features(c)))).collect();
     let s_all: Vec<[f32; 4]> = s_text.iter().chain(&s_audio).copied().collect();
     let w_all: Vec<[f32; 4]> = wide.iter().chain(&wide).copied().collect();

@@ -1,8 +1,7 @@
 //! The distilled student classifier: a small transformer over words, timing and acoustic tokens
 //! (see [`model`]), loaded from a model directory (`config.json`, `model.safetensors`,
 //! `tokenizer.json`, and `wide.json` / `wide.safetensors` when it has a linear companion, see
-//! [`wide`]) and calibrated
-//! by a temperature fitted on dev.
+//! [`wide`]) and calibrated by a temperature fitted on dev.
 
 pub mod fast;
 pub mod hub;
