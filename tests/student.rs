@@ -82,6 +82,26 @@ fn tiny_config(dir: &Path) -> TrainConfig {
     }
 }
 
+/// A decider without wakewords: every case goes through the classifier.
+fn classifier_only(student: StudentClassifier) -> Decider {
+    let no_wakewords = bargein::detect::DetectConfig {
+        robot_names: vec![],
+        stop_words: vec![],
+        asr_spellings: vec![],
+        ..Default::default()
+    };
+    Decider::with_config(Box::new(student), no_wakewords, Default::default())
+}
+
+/// The decider's probabilities for `case`, asserted equal to `want` to 1e-6.
+fn assert_probs(decider: &Decider, case: &bargein::data::Case, want: &[f32; 4]) -> [f32; 4] {
+    let got = decider.decide_with_intent(&Query::from_case(case)).unwrap().probs.unwrap().0;
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() < 1e-6, "{}: {got:?} vs {want:?}", case.id);
+    }
+    got
+}
+
 #[test]
 fn short_training_learns_and_reloads_identically() {
     let dir = std::env::temp_dir().join(format!("bargein-student-{}", std::process::id()));
@@ -100,19 +120,9 @@ fn short_training_learns_and_reloads_identically() {
     // path, training measured with the candle forward, so this also checks the two agree)
     let student = StudentClassifier::load(dir.join("model")).unwrap();
     let dev_cases = read_cases(dir.join("dev.jsonl")).unwrap();
-    // no wakewords: every case goes through the classifier
-    let no_wakewords = bargein::detect::DetectConfig {
-        robot_names: vec![],
-        stop_words: vec![],
-        asr_spellings: vec![],
-        ..Default::default()
-    };
-    let decider = Decider::with_config(Box::new(student), no_wakewords, Default::default());
+    let decider = classifier_only(student);
     for (case, want) in dev_cases.iter().zip(&report.dev_sample_probs) {
-        let got = decider.decide_with_intent(&Query::from_case(case)).unwrap().probs.unwrap().0;
-        for (g, w) in got.iter().zip(want) {
-            assert!((g - w).abs() < 1e-6, "{}: {got:?} vs {want:?}", case.id);
-        }
+        assert_probs(&decider, case, want);
     }
     // bad model directories
     let model = dir.join("model");
@@ -494,19 +504,10 @@ fn wide_companion_trains_joins_and_reloads_identically() {
     assert!(wc.weight > 0.0 && wc.features == w.features && w.features > 100, "{wc:?}");
     assert_eq!(joined.config.temperature, report.temperature);
     let dev_cases = read_cases(dir.join("dev.jsonl")).unwrap();
-    let no_wakewords = bargein::detect::DetectConfig {
-        robot_names: vec![],
-        stop_words: vec![],
-        asr_spellings: vec![],
-        ..Default::default()
-    };
-    let decider = Decider::with_config(Box::new(joined), no_wakewords, Default::default());
+    let decider = classifier_only(joined);
     let mut moved = 0f32;
     for (case, want) in dev_cases.iter().zip(&report.dev_sample_probs) {
-        let got = decider.decide_with_intent(&Query::from_case(case)).unwrap().probs.unwrap().0;
-        for (g, w) in got.iter().zip(want) {
-            assert!((g - w).abs() < 1e-6, "{}: {got:?} vs {want:?}", case.id);
-        }
+        let got = assert_probs(&decider, case, want);
         let mi = bargein::train::student_case_input(&alone, case, None).unwrap();
         let before = alone.probs(&mi);
         moved = moved.max(got.iter().zip(&before).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max));

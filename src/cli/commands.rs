@@ -633,15 +633,7 @@ fn finish_training(
             "linear companion: {} features, dev macro-F1 alone {:.4}, transformer {:.4}, joined {:.4} (weight {:.2}, {:.1} s)",
             w.features, w.dev_macro_f1_wide, w.dev_macro_f1_transformer, w.dev_macro_f1_combined, w.weight, w.seconds
         );
-        bargein::train::plots::write_plots(
-            out,
-            &report.name,
-            &report.epochs,
-            report.best_epoch,
-            &report.dev_confusion_text,
-            report.dev_confusion_audio.as_ref(),
-        )
-        .map_err(super::internal)?;
+        bargein::train::write_report_plots(out, &report).map_err(super::internal)?;
     }
     report_plots(&bargein::train::plots::Plots {
         files: [bargein::train::plots::LEARNING_CURVES, bargein::train::plots::CONFUSION]

@@ -15,7 +15,7 @@
 //!
 //! All zero when the user said no counted word.
 
-use super::text::{normalize_words, FILLERS};
+use super::text::{normalize_parts, normalize_words, FILLERS};
 
 /// Number of overlap features.
 pub const N_OVERLAP: usize = 6;
@@ -33,10 +33,6 @@ pub const NAMES: [&str; N_OVERLAP] = [
     "run_in_said_tail10/3",
     "run_in_unsaid_head6/3",
 ];
-
-fn words_of(parts: &[&str]) -> Vec<String> {
-    parts.iter().flat_map(|w| normalize_words(w)).collect()
-}
 
 /// Longest run of consecutive `user` words that appears as consecutive words of `robot`.
 fn longest_run(user: &[String], robot: &[String]) -> usize {
@@ -60,9 +56,9 @@ pub fn overlap_features(user_text: &str, said: &[&str], unsaid: &[&str]) -> [f32
     if user.is_empty() {
         return [0.0; N_OVERLAP];
     }
-    let said = words_of(&said[said.len().saturating_sub(TAIL * 4)..]);
+    let said = normalize_parts(&said[said.len().saturating_sub(TAIL * 4)..]);
     let tail = &said[said.len().saturating_sub(TAIL)..];
-    let unsaid = words_of(&unsaid[..unsaid.len().min(HEAD * 2)]);
+    let unsaid = normalize_parts(&unsaid[..unsaid.len().min(HEAD * 2)]);
     let head = &unsaid[..unsaid.len().min(HEAD)];
     let share = |set: &[String]| user.iter().filter(|w| set.contains(w)).count() as f32 / user.len() as f32;
     let prefix = user.iter().zip(&unsaid).take_while(|(u, r)| u == r).count();

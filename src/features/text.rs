@@ -38,6 +38,12 @@ pub fn normalize_words(text: &str) -> Vec<String> {
         .collect()
 }
 
+/// The normalised words of a list of words as spoken (a robot's said or unsaid words): each
+/// normalised as by [`normalize_words`], in order.
+pub fn normalize_parts(parts: &[&str]) -> Vec<String> {
+    parts.iter().flat_map(|w| normalize_words(w)).collect()
+}
+
 /// The transcript as one normalised string, words separated by single spaces.
 pub fn normalize(text: &str) -> String {
     normalize_words(text).join(" ")

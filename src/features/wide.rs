@@ -16,7 +16,7 @@
 //!
 //! A feature counts once per interruption, whatever its number of occurrences.
 
-use super::text::normalize_words;
+use super::text::{normalize_parts, normalize_words};
 
 /// The name of this feature recipe (kept in `config.json`, so that a model trained on another
 /// recipe is not fed this one).
@@ -28,10 +28,6 @@ pub const TAIL: usize = 10;
 /// Unsaid words the `n:` features and the `ovn:` count look at.
 pub const UNSAID: usize = 6;
 
-fn words_of(parts: &[&str]) -> Vec<String> {
-    parts.iter().flat_map(|w| normalize_words(w)).collect()
-}
-
 /// The features of one interruption, sorted and without repeats. `said` and `unsaid` are the
 /// robot's words as spoken (the unit of `said_words`), `remaining_s` its planned speech left.
 pub fn wide_features(user_text: &str, said: &[&str], unsaid: &[&str], remaining_s: f64) -> Vec<String> {
@@ -39,8 +35,8 @@ pub fn wide_features(user_text: &str, said: &[&str], unsaid: &[&str], remaining_
     if user_text.contains('?') {
         user.push("?".into());
     }
-    let said_words = words_of(said);
-    let unsaid_words = words_of(unsaid);
+    let said_words = normalize_parts(said);
+    let unsaid_words = normalize_parts(unsaid);
     let head: Vec<&String> = unsaid_words.iter().take(UNSAID).collect();
     let tail: Vec<&String> = said_words.iter().rev().take(TAIL).collect();
     let mut f: Vec<String> = user.iter().map(|w| format!("u:{w}")).collect();

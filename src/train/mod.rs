@@ -962,15 +962,20 @@ pub fn train(cfg: &TrainConfig, out: &Path, mut progress: impl FnMut(Progress)) 
     std::fs::rename(&tmp, out.join("model.safetensors")).map_err(|e| TrainError::Other(e.to_string()))?;
     atomic_write(out.join("config.json"), serde_json::to_string_pretty(&scfg).expect("config serialises").as_bytes())?;
     atomic_write(out.join("tokenizer.json"), tok_json.as_bytes())?;
+    write_report_plots(out, &report)?;
+    Ok(report)
+}
+
+/// Writes the plots of a training report (its learning curves and dev confusions) into `dir`.
+pub fn write_report_plots(dir: &Path, report: &TrainReport) -> Result<plots::Plots, TrainError> {
     plots::write_plots(
-        out,
+        dir,
         &report.name,
         &report.epochs,
         report.best_epoch,
         &report.dev_confusion_text,
         report.dev_confusion_audio.as_ref(),
-    )?;
-    Ok(report)
+    )
 }
 
 /// A copy of every variable, by name.
@@ -1309,12 +1314,5 @@ pub fn replot(cfg: &TrainConfig, dir: &Path) -> Result<plots::Plots, TrainError>
     metrics["training"]["dev_confusion_text"] = serde_json::json!(report.dev_confusion_text);
     metrics["training"]["dev_confusion_audio"] = serde_json::json!(report.dev_confusion_audio);
     atomic_write(&metrics_path, serde_json::to_string_pretty(&metrics).expect("metrics serialise").as_bytes())?;
-    plots::write_plots(
-        dir,
-        &report.name,
-        &report.epochs,
-        report.best_epoch,
-        &report.dev_confusion_text,
-        report.dev_confusion_audio.as_ref(),
-    )
+    write_report_plots(dir, &report)
 }
