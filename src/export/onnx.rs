@@ -7,7 +7,9 @@
 //! `input_ids` int64 `[B, L]`, `type_ids` int64 `[B, L]` (0 user, 1 said, 2 unsaid),
 //! `lex_mask` float `[B, L]` (1 real token, 0 padding), `timing` float `[B, timing_dim]`,
 //! `acoustic` float `[B, acoustic_tokens, acoustic_dim]` (zeros without audio),
-//! `acoustic_mask` float `[B]` (1 when the acoustic tokens are present).
+//! `acoustic_mask` float `[B]` (1 when the acoustic tokens are present), and for a model with a
+//! linear companion `wide_rows` int64 `[B, F]` (its rows of the example's features, padded with
+//! the zero row after the last; `F` dynamic, at least 1).
 //! Outputs: `logits` float `[B, labels]` (before temperature) and `probs` float `[B, labels]`
 //! (softmax of logits / temperature).
 
